@@ -1,0 +1,213 @@
+"""The communication flight corridor and the initial path (paper §3.2, Algorithm 1).
+
+The corridor Ω_CFC of node n is the set of UAV positions where its expected rate
+clears the demodulation threshold despite the jammers (constraint 25). For each
+node that still has data, the path runs w1 (where the UAV is) → w2 (entry into
+the corridor on the way to the node) → w3 (above the node) → w4 (exit from the
+corridor on the way onward) → w5 (the next node's w2, or the end). Transit legs
+follow the rest-to-rest trapezoidal profile (eqs. 36–38); the collection legs
+w2→w3→w4 get K2 + K3 = Q / (r_min δ) slots split by length (eqs. 40–42), or the
+trapezoid's slots where that is more (the paper's max rule).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+from companion import radio
+from companion.kinematics import rest_to_rest_time_s, trapezoid_distance_m
+from companion.scene import PlanRequest
+
+
+class LegKind(Enum):
+    TRANSIT = "transit"
+    COLLECT = "collect"
+
+
+@dataclass(frozen=True)
+class Leg:
+    """A polyline leg (P, 3) m ENU flown in ``slots`` slots."""
+
+    kind: LegKind
+    points_m: np.ndarray
+    slots: int
+    node: int | None = None
+
+    @property
+    def length_m(self) -> float:
+        return float(np.sum(np.linalg.norm(np.diff(self.points_m, axis=0), axis=1)))
+
+
+@dataclass(frozen=True)
+class InitialPath:
+    """The initial path: its legs and the dense positions (K+1, 3) at the slots."""
+
+    legs: tuple[Leg, ...]
+    position_m: np.ndarray
+    slot_s: float
+    order: tuple[int, ...]
+
+    @property
+    def slots(self) -> int:
+        return self.position_m.shape[0] - 1
+
+    @property
+    def waypoints_m(self) -> np.ndarray:
+        pts = [self.legs[0].points_m[0]] if self.legs else []
+        for leg in self.legs:
+            pts.extend(leg.points_m[1:])
+        return np.array(pts)
+
+
+def in_corridor(req: PlanRequest, node: int, uav_m: np.ndarray, t_s: np.ndarray | float) -> np.ndarray:
+    """Whether positions (K, 3) are in node's corridor at times t (scalar or (K,))."""
+    return corridor_rate_bps(req, node, uav_m, t_s) >= req.channel.min_rate_bps
+
+
+def corridor_rate_bps(req: PlanRequest, node: int, uav_m: np.ndarray, t_s: np.ndarray | float) -> np.ndarray:
+    uav_m = np.atleast_2d(uav_m)
+    t = np.broadcast_to(np.asarray(t_s, dtype=float), (uav_m.shape[0],))
+    node_m = req.node_positions_m(t)[:, node, :]
+    jam_m = req.jammer_positions_m(t)
+    return radio.expected_rate_bps(
+        req.channel, uav_m, node_m, req.node_power_w[node], jam_m, req.jammer_power_w
+    )
+
+
+def _boundary(req: PlanRequest, node: int, a: np.ndarray, b: np.ndarray, t_s: float,
+              entering: bool) -> np.ndarray:  # fmt: skip
+    """First point from a towards b where membership changes (entering or leaving)."""
+    s = np.linspace(0.0, 1.0, 201)
+    pts = a + s[:, None] * (b - a)
+    inside = in_corridor(req, node, pts, t_s)
+    want = inside if entering else ~inside
+    idx = np.flatnonzero(want)
+    if idx.size == 0:
+        return b.copy() if entering else b.copy()
+    i = int(idx[0])
+    if i == 0:
+        return a.copy()
+    lo, hi = s[i - 1], s[i]
+    for _ in range(30):  # bisection to ~1e-9 of the segment
+        mid = 0.5 * (lo + hi)
+        hit = bool(in_corridor(req, node, (a + mid * (b - a))[None, :], t_s)[0])
+        if hit == entering:
+            hi = mid
+        else:
+            lo = mid
+    return a + hi * (b - a)
+
+
+def collection_altitude_m(req: PlanRequest) -> float:
+    """Altitude of w3 above a node: low (rate grows as d^-α), clear of the floor."""
+    u = req.mission.uav
+    return float(np.clip(u.min_alt_m + 10.0, u.min_alt_m, u.max_alt_m))
+
+
+def visit_order(start_m: np.ndarray, targets_m: np.ndarray, end_m: np.ndarray) -> tuple[int, ...]:
+    """Order of targets (T, 3) minimising the start → targets → end path length.
+
+    Exhaustive for up to 7 targets, nearest neighbour beyond.
+    """
+    n = len(targets_m)
+    if n == 0:
+        return ()
+
+    def length(order: tuple[int, ...]) -> float:
+        pts = np.vstack([start_m, targets_m[list(order)], end_m])
+        return float(np.sum(np.linalg.norm(np.diff(pts[:, :2], axis=0), axis=1)))
+
+    if n <= 7:
+        return min(itertools.permutations(range(n)), key=length)
+    order, here, left = [], start_m, set(range(n))
+    while left:
+        nxt = min(left, key=lambda i: float(np.linalg.norm(targets_m[i, :2] - here[:2])))
+        order.append(nxt)
+        left.remove(nxt)
+        here = targets_m[nxt]
+    return tuple(order)
+
+
+def transit_slots(length_m: float, req: PlanRequest) -> int:
+    u, dt = req.mission.uav, req.mission.planner.slot_s
+    return max(1, math.ceil(rest_to_rest_time_s(length_m, u.max_speed_m_s, u.max_accel_m_s2) / dt - 1e-9))
+
+
+def build_legs(req: PlanRequest) -> tuple[list[Leg], tuple[int, ...]]:
+    """Algorithm 1 over every node with data outstanding, in the best visiting order."""
+    mission = req.mission
+    dt = mission.planner.slot_s
+    here = np.asarray(req.start.position_m, dtype=float)
+    end = np.asarray(mission.uav.end_m, dtype=float)
+    u = mission.uav
+    z_c = collection_altitude_m(req)
+    pending = [n for n in range(len(mission.nodes)) if req.remaining_bits[n] > 0.0]
+    # predicted node positions at a rough arrival time, for the ordering
+    t_guess = req.t0_s + np.array(
+        [rest_to_rest_time_s(float(np.linalg.norm(p - here)), u.max_speed_m_s, u.max_accel_m_s2)
+         for p in req.node_positions_m(np.array([req.t0_s]))[0]]
+    )  # fmt: skip
+    guess = np.array([req.node_positions_m(np.array([t_guess[n]]))[0, n] for n in range(len(mission.nodes))])
+    sub = visit_order(here, guess[pending], end) if pending else ()
+    order = tuple(pending[i] for i in sub)
+    legs: list[Leg] = []
+    t_here = req.t0_s
+    for k, n in enumerate(order):
+        # w3: above the node where it is predicted to be when the UAV arrives
+        t_arr = t_here
+        for _ in range(3):
+            w3 = req.node_positions_m(np.array([t_arr]))[0, n].copy()
+            w3[2] = z_c
+            t_arr = t_here + rest_to_rest_time_s(float(np.linalg.norm(w3 - here)), u.max_speed_m_s,
+                                                 u.max_accel_m_s2)  # fmt: skip
+        nxt = guess[order[k + 1]].copy() if k + 1 < len(order) else end
+        if k + 1 < len(order):
+            nxt[2] = z_c
+        w2 = _boundary(req, n, here, w3, t_arr, entering=True)
+        w4 = _boundary(req, n, w3, nxt, t_arr, entering=False)
+        d2, d3 = float(np.linalg.norm(w3 - w2)), float(np.linalg.norm(w4 - w3))
+        k_data = math.ceil(req.remaining_bits[n] / (mission.radio.min_rate_bps * dt) - 1e-9)
+        share2 = d2 / (d2 + d3) if d2 + d3 > 0 else 0.5
+        k2 = max(math.ceil(k_data * share2), transit_slots(d2, req) if d2 > 0 else 0)
+        k3 = max(k_data - math.ceil(k_data * share2), transit_slots(d3, req) if d3 > 0 else 0)
+        if float(np.linalg.norm(w2 - here)) > 1e-6:
+            legs.append(Leg(LegKind.TRANSIT, np.array([here, w2]), transit_slots(float(np.linalg.norm(w2 - here)), req)))
+        legs.append(Leg(LegKind.COLLECT, np.array([w2, w3]), max(k2, 1), n))
+        legs.append(Leg(LegKind.COLLECT, np.array([w3, w4]), max(k3, 1), n))
+        t_here = t_arr + (k2 + k3) * dt
+        here = w4
+    legs.append(Leg(LegKind.TRANSIT, np.array([here, end]), transit_slots(float(np.linalg.norm(end - here)), req)))
+    return legs, order
+
+
+def densify(legs: list[Leg], req: PlanRequest) -> np.ndarray:
+    """Positions (K+1, 3) at every slot: trapezoid on transit legs, uniform on collection."""
+    u, dt = req.mission.uav, req.mission.planner.slot_s
+    out = [legs[0].points_m[0]]
+    for leg in legs:
+        seg = np.linalg.norm(np.diff(leg.points_m, axis=0), axis=1)
+        cum = np.concatenate([[0.0], np.cumsum(seg)])
+        total = cum[-1]
+        k = np.arange(1, leg.slots + 1)
+        if leg.kind is LegKind.TRANSIT:
+            t_need = rest_to_rest_time_s(total, u.max_speed_m_s, u.max_accel_m_s2)
+            s = trapezoid_distance_m(k * dt * t_need / (leg.slots * dt), total, u.max_speed_m_s, u.max_accel_m_s2)
+        else:
+            s = total * k / leg.slots
+        if total <= 0.0:
+            pts = np.repeat(leg.points_m[:1], leg.slots, axis=0)
+        else:
+            pts = np.stack([np.interp(s, cum, leg.points_m[:, i]) for i in range(3)], axis=1)
+        out.extend(pts)
+    return np.array(out)
+
+
+def initial_path(req: PlanRequest) -> InitialPath:
+    """Algorithm 1, without obstacle correction (see :mod:`companion.obstacles`)."""
+    legs, order = build_legs(req)
+    return InitialPath(tuple(legs), densify(legs, req), req.mission.planner.slot_s, order)

@@ -1,0 +1,89 @@
+"""A plan: a trajectory on the slot grid with what it is expected to collect."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from companion import radio
+from companion.kinematics import Trajectory, rest_to_rest_time_s
+from companion.mission import Mission
+from companion.sca import SolveStatus
+from companion.scene import PlanRequest
+
+
+def expected_bits(req: PlanRequest, traj: Trajectory) -> np.ndarray:
+    """Expected bits per node over slots k = 1..K (DESIGN.md), (N,) bit.
+
+    Uses the request's motion models for the node and jammer positions at the
+    slot times t0 + k·slot_s.
+    """
+    t = req.t0_s + traj.t_s[1:]
+    w = traj.position_m[1:]
+    nodes = req.node_positions_m(t)
+    jams = req.jammer_positions_m(t)
+    out = np.zeros(len(req.mission.nodes))
+    for i in range(len(out)):
+        r = radio.expected_rate_bps(req.channel, w, nodes[:, i, :], req.node_power_w[i], jams, req.jammer_power_w)
+        out[i] = float(np.sum(radio.counted_bits(req.channel, r)))
+    return out
+
+
+def lower_bound_s(mission: Mission) -> float:
+    """Rest-to-rest straight-line time from start_m to end_m (the kinematic bound)."""
+    u = mission.uav
+    d = float(np.linalg.norm(np.asarray(u.end_m) - np.asarray(u.start_m)))
+    return rest_to_rest_time_s(d, u.max_speed_m_s, u.max_accel_m_s2)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A planner's answer. ``trajectory`` times are from ``t0_s`` (mission time)."""
+
+    planner: str
+    status: SolveStatus
+    trajectory: Trajectory
+    t0_s: float
+    expected_bits: np.ndarray
+    required_bits: np.ndarray
+    initial_path_m: np.ndarray
+    iterations: int
+    solve_time_s: float
+    lower_bound_s: float
+    paper_slots: int
+    detail: str = ""
+    probes: tuple[tuple[int, bool], ...] = field(default=())
+
+    @property
+    def usable(self) -> bool:
+        return self.status in (SolveStatus.OPTIMAL, SolveStatus.FEASIBLE)
+
+    @property
+    def mission_time_s(self) -> float:
+        return self.t0_s + self.trajectory.duration_s
+
+    def to_json(self, mission: Mission) -> dict[str, Any]:
+        tr = self.trajectory
+        return {
+            "mission": mission.name,
+            "planner": self.planner,
+            "status": self.status.value,
+            "detail": self.detail,
+            "slot_s": tr.slot_s,
+            "t_s": (self.t0_s + tr.t_s).tolist(),
+            "position_m": tr.position_m.tolist(),
+            "velocity_m_s": tr.velocity_m_s.tolist(),
+            "acceleration_m_s2": tr.acceleration_m_s2.tolist(),
+            "jerk_m_s3": tr.jerk_m_s3.tolist(),
+            "expected_bits": {n.id: float(b) for n, b in zip(mission.nodes, self.expected_bits, strict=True)},
+            "required_bits": {n.id: float(b) for n, b in zip(mission.nodes, self.required_bits, strict=True)},
+            "initial_path_m": self.initial_path_m.tolist(),
+            "paper_slots": self.paper_slots,
+            "slots": tr.slots,
+            "iterations": self.iterations,
+            "solve_time_s": self.solve_time_s,
+            "mission_time_s": self.mission_time_s,
+            "lower_bound_s": self.lower_bound_s,
+        }
