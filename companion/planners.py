@@ -22,7 +22,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from companion.corridor import initial_path
-from companion.kinematics import KinematicState, Trajectory, rest_to_rest_time_s, rollout
+from companion.kinematics import Trajectory, rest_to_rest_time_s, rollout
 from companion.mission import Mission
 from companion.obstacles import correct
 from companion.plan import Plan, expected_bits
@@ -71,31 +71,41 @@ def _remaining_lower_bound_s(req: PlanRequest) -> float:
 
 
 class CfcScaPlanner:
-    """CFC initial path → obstacle correction → SCA, with a minimum-time search."""
+    """CFC initial path → obstacle correction → SCA, with a minimum-time search.
 
-    def __init__(self, mission: Mission, name: str = "cfc-sca", config: ScaConfig = ScaConfig(),
-                 warm_iterations: int = 2) -> None:  # fmt: skip
+    ``coarse`` is the grid the search runs on; ``fine`` (optional) re-solves the
+    best coarse plan on a finer grid and searches the last coarse interval slot
+    by slot (coarse-to-fine), which is how ``cfc-sca`` reaches the paper's grid
+    without a slot-grid bisection.
+    """
+
+    def __init__(self, mission: Mission, name: str, coarse: ScaConfig, fine: ScaConfig | None = None,
+                 warm_iterations: int = 1) -> None:  # fmt: skip
         self.name = name
         self.mission = mission
-        self.config = config
+        self.coarse = coarse
+        self.fine = fine
         self.warm_iterations = warm_iterations
-        self._problems: dict[int, ConvexSubproblem] = {}
+        self._problems: dict[tuple[int, int], ConvexSubproblem] = {}
 
     # ---------------------------------------------------------------- helpers
-    @property
-    def interval_s(self) -> float:
-        return self.config.interval_slots * self.mission.planner.slot_s
-
-    def problem(self, intervals: int) -> ConvexSubproblem:
+    def problem(self, config: ScaConfig, intervals: int) -> ConvexSubproblem:
         """A built subproblem with at least ``intervals`` intervals (cached)."""
-        fits = [n for n in self._problems if n >= intervals]
+        key = config.interval_slots
+        fits = [n for (m, n) in self._problems if m == key and n >= intervals]
         if fits and min(fits) <= 1.6 * intervals + 10:
-            return self._problems[min(fits)]
-        size = int(math.ceil(intervals * 1.15)) + 2
-        prob = ConvexSubproblem(self.mission, size, self.config)
-        log.debug("built %s subproblem with %d intervals in %.3f s", self.name, size, prob.build_time_s)
-        self._problems[size] = prob
+            return self._problems[(key, min(fits))]
+        size = int(math.ceil(intervals * 1.1)) + 2
+        prob = ConvexSubproblem(self.mission, size, config)
+        log.debug("built %s subproblem (%d × %d slots) in %.3f s", self.name, size, key, prob.build_time_s)
+        self._problems[(key, size)] = prob
         return prob
+
+    def prepare(self, horizon_s: float) -> float:
+        """Build the subproblems for a horizon ahead of time; returns the seconds spent."""
+        t0 = time.perf_counter()
+        self.problem(self.coarse, intervals_for(horizon_s, self.mission, self.coarse))
+        return time.perf_counter() - t0
 
     def _subproblem(self, req: PlanRequest, prob: ConvexSubproblem, active: int, ref: np.ndarray) -> Subproblem:
         t = req.t0_s + prob.point_times_s()
@@ -111,21 +121,20 @@ class CfcScaPlanner:
             remaining_bits=np.maximum(req.remaining_bits, 0.0),
         )
 
-    def _reference(self, prob: ConvexSubproblem, active: int, path_m: np.ndarray,
-                   path_dt_s: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    def _reference(self, prob: ConvexSubproblem, active: int, path_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Check-point reference (P, 3) and a state guess (n+1, 9) from a path.
 
-        The path (K+1, 3), sampled every ``path_dt_s``, is time-scaled uniformly
-        to ``active`` intervals; padding points sit at the end.
+        The path (K+1, 3) on the slot grid is re-timed to ``active`` intervals by
+        :func:`warp` (slow stretches shortened first, so the guess stays within
+        the speed limit where it can); padding points sit at the end.
         """
+        dt = self.mission.planner.slot_s
         end = np.asarray(self.mission.uav.end_m, dtype=float)
-        k_path = path_m.shape[0] - 1
         horizon = active * prob.h_s
-        grid = np.arange(k_path + 1) / max(k_path, 1)
+        t_new, pos_new = warp(path_m, dt, horizon, 0.9 * self.mission.uav.max_speed_m_s)
 
         def at(t: np.ndarray) -> np.ndarray:
-            frac = np.clip(t / horizon, 0.0, 1.0)
-            pts = np.stack([np.interp(frac, grid, path_m[:, i]) for i in range(3)], axis=1)
+            pts = np.stack([np.interp(t, t_new, pos_new[:, i]) for i in range(3)], axis=1)
             pts[t > horizon + 1e-9] = end
             return pts
 
@@ -135,61 +144,108 @@ class CfcScaPlanner:
         vel = np.gradient(pos, prob.h_s, axis=0)
         vel[tb >= horizon] = 0.0
         vel[0] = 0.0
+        speed = np.linalg.norm(vel, axis=1)
+        vmax = 0.95 * self.mission.uav.max_speed_m_s
+        vel *= np.minimum(1.0, vmax / np.maximum(speed, 1e-9))[:, None]
         states = np.hstack([pos, vel, np.zeros_like(pos)])
         return ref, states
 
-    def _fine(self, req: PlanRequest, sol: SubSolution, active: int) -> Trajectory:
-        jerks = np.repeat(sol.jerks[:active], self.config.interval_slots, axis=0)
+    def _fine(self, req: PlanRequest, prob: ConvexSubproblem, sol: SubSolution, active: int) -> Trajectory:
+        jerks = np.repeat(sol.jerks[:active], prob.config.interval_slots, axis=0)
         return rollout(req.start, jerks, self.mission.planner.slot_s)
 
-    def _sca(self, req: PlanRequest, prob: ConvexSubproblem, active: int, ref: np.ndarray,
-             guess: np.ndarray, max_iterations: int,
-             warm: SubSolution | None = None) -> _Attempt:  # fmt: skip
-        """Algorithm 3 at a fixed number of active intervals."""
-        cfg = self.config
+    def _sca(self, req: PlanRequest, prob: ConvexSubproblem, active: int, ref: np.ndarray, guess: np.ndarray,
+             max_iterations: int, stop_when_feasible: bool, robust: bool = True) -> _Attempt:  # fmt: skip
+        """Algorithm 3 at a fixed number of active intervals.
+
+        Each iteration solves the subproblem linearised at the previous iterate and
+        checks the result on the slot grid with the true model; the best verified
+        iterate is kept. Stops on convergence, on the first verified iterate when
+        asked, or when the data slack stalls (the horizon is too short).
+        """
+        cfg = prob.config
         best: _Attempt | None = None
         last: _Attempt | None = None
         x0 = guess
-        lam = (warm.lam_g, warm.lam_x) if warm is not None and warm.x.shape == guess.shape else (None, None)
         prev_obj, prev_slack = math.inf, math.inf
         stall = 0
         for it in range(1, max_iterations + 1):
-            sp = self._subproblem(req, prob, active, ref)
-            sol = prob.solve(sp, x0, *lam)
+            sol = prob.solve(self._subproblem(req, prob, active, ref), x0, robust)
             if not sol.ok:
-                reason = f"subproblem {sol.status}"
                 if last is None:
                     last = _Attempt(False, False, rollout(req.start, np.zeros((0, 3)), 1.0), np.zeros(0), it,
-                                    math.inf, None, reason)  # fmt: skip
-                last.reason = reason
+                                    math.inf, None, f"subproblem {sol.status}")  # fmt: skip
+                else:
+                    last.reason = f"subproblem {sol.status}"
                 break
-            traj = self._fine(req, sol, active)
+            traj = self._fine(req, prob, sol, active)
             bits = expected_bits(req, traj)
             bad = violations(self.mission, traj)
             short = np.flatnonzero(bits < req.remaining_bits * (1 - 1e-9))
             feasible = not bad and short.size == 0
             converged = abs(prev_obj - sol.objective) <= cfg.tolerance * max(1.0, abs(sol.objective))
-            reason = "; ".join(bad) if bad else (
-                f"data short for {', '.join(self.mission.nodes[i].id for i in short)}" if short.size else "")  # fmt: skip
+            if bad:
+                reason = "; ".join(bad)
+            elif short.size:
+                reason = f"data short for {', '.join(self.mission.nodes[i].id for i in short)}"
+            else:
+                reason = ""
             last = _Attempt(feasible, converged, traj, bits, it, sol.objective, sol, reason)
             if feasible and (best is None or sol.objective < best.objective):
                 best = last
-            if feasible and converged:
+            if feasible and (converged or stop_when_feasible):
                 break
             slack = float(np.sum(sol.slack))
-            stall = stall + 1 if slack > 1e-3 and slack > 0.98 * prev_slack else 0
+            stall = stall + 1 if slack > 1e-3 and slack > 0.9 * prev_slack else 0
             if stall >= 2:
                 break
             prev_obj, prev_slack = sol.objective, slack
             ref = prob.check_point_positions(sol.states, sol.jerks)
-            x0, lam = sol.x, (sol.lam_g, sol.lam_x)
+            x0 = sol.x
         out = best if best is not None else last
         assert out is not None
         return out
 
-    def _result(self, req: PlanRequest, att: _Attempt, status: SolveStatus, t_start: float, iterations: int,
-                path_m: np.ndarray, paper_slots: int, detail: str,
-                probes: tuple[tuple[int, bool], ...]) -> Plan:  # fmt: skip
+    def _probe(self, req: PlanRequest, cfg: ScaConfig, active: int, path_m: np.ndarray, size: int,
+               iterations: int, stop_when_feasible: bool, robust: bool = True) -> _Attempt:  # fmt: skip
+        prob = self.problem(cfg, size)
+        ref, states = self._reference(prob, active, path_m)
+        guess = prob.guess(states, np.zeros((prob.n, 3)))
+        return self._sca(req, prob, active, ref, guess, iterations, stop_when_feasible, robust)
+
+    def _search(self, req: PlanRequest, cfg: ScaConfig, path_m: np.ndarray, n_hi: int, n_lo: int,
+                stats: dict) -> tuple[_Attempt | None, int, _Attempt]:  # fmt: skip
+        """Smallest feasible number of intervals in (n_lo, n_hi], by bisection."""
+        best: _Attempt | None = None
+        best_n = n_hi
+        last: _Attempt | None = None
+        for grow in (1.0, 1.3, 1.7):  # the upper end first, widened if the SCA cannot meet it
+            n = int(math.ceil(n_hi * grow))
+            att = self._probe(req, cfg, n, path_m, n, cfg.max_iterations, True)
+            stats["iterations"] += att.iterations
+            stats["probes"].append((n * cfg.interval_slots, att.feasible))
+            last = att
+            if att.feasible:
+                best, best_n = att, n
+                break
+        if best is None:
+            assert last is not None
+            return None, n_hi, last
+        lo, hi, size = n_lo, best_n, best_n
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            att = self._probe(req, cfg, mid, best.trajectory.position_m, size, cfg.max_iterations, True, False)
+            stats["iterations"] += att.iterations
+            stats["probes"].append((mid * cfg.interval_slots, att.feasible))
+            log.debug("probe %d: %s after %d iterations %s", mid, att.feasible, att.iterations, att.reason)
+            if att.feasible:
+                hi, best = mid, att
+            else:
+                lo = mid
+        return best, hi, best
+
+    def _result(self, req: PlanRequest, att: _Attempt, status: SolveStatus, t_start: float, stats: dict,
+                path_m: np.ndarray, paper_slots: int, detail: str) -> Plan:  # fmt: skip
         return Plan(
             planner=self.name,
             status=status,
@@ -198,90 +254,126 @@ class CfcScaPlanner:
             expected_bits=att.bits if att.bits.size else np.zeros(len(self.mission.nodes)),
             required_bits=np.maximum(req.remaining_bits, 0.0),
             initial_path_m=path_m,
-            iterations=iterations,
+            iterations=stats["iterations"],
             solve_time_s=time.perf_counter() - t_start,
             lower_bound_s=_remaining_lower_bound_s(req),
             paper_slots=paper_slots,
             detail=detail,
-            probes=probes,
+            probes=tuple(stats["probes"]),
         )
 
     # ------------------------------------------------------------------- API
     def plan(self, req: PlanRequest) -> Plan:
         t_start = time.perf_counter()
-        cfg = self.config
+        cfg = self.coarse
+        dt = self.mission.planner.slot_s
         path = correct(initial_path(req), req)
         paper_slots = path.slots
-        n_hi = intervals_for(paper_slots * self.mission.planner.slot_s, self.mission, cfg)
-        n_lo = max(1, int(math.floor(_remaining_lower_bound_s(req) / self.interval_s)) - 1)
-        total_iter = 0
-        probes: list[tuple[int, bool]] = []
-        best: _Attempt | None = None
-        best_n = n_hi
-        last: _Attempt | None = None
-        # the paper's K first (widened if the SCA cannot meet it)
-        for grow in (1.0, 1.3, 1.7):
-            n = int(math.ceil(n_hi * grow))
-            prob = self.problem(n)
-            ref, states = self._reference(prob, n, path.position_m, path.slot_s)
-            att = self._sca(req, prob, n, ref, prob.guess(states, np.zeros((prob.n, 3))), cfg.max_iterations)
-            total_iter += att.iterations
-            probes.append((n, att.feasible))
-            last = att
-            if att.feasible:
-                best, best_n = att, n
-                break
+        stats: dict = {"iterations": 0, "probes": []}
+        n_hi = intervals_for(paper_slots * dt, self.mission, cfg)
+        n_lo = max(0, int(math.floor(_remaining_lower_bound_s(req) / (cfg.interval_slots * dt))) - 1)
+        best, best_n, last = self._search(req, cfg, path.position_m, n_hi, n_lo, stats)
         if best is None:
-            assert last is not None
             log.warning("%s: no feasible plan (%s)", self.name, last.reason)
-            return self._result(req, last, SolveStatus.FAILED, t_start, total_iter, path.position_m, paper_slots,
-                                last.reason, tuple(probes))  # fmt: skip
-        lo, hi = n_lo, best_n
+            return self._result(req, last, SolveStatus.FAILED, t_start, stats, path.position_m, paper_slots,
+                                last.reason)  # fmt: skip
+        polish = self._probe(req, cfg, best_n, best.trajectory.position_m, n_hi, cfg.max_iterations, False)
+        stats["iterations"] += polish.iterations
+        if polish.feasible:
+            best = polish
+        if self.fine is not None:
+            best = self._refine(req, best, best_n * cfg.interval_slots, cfg.interval_slots, stats)
+        status = SolveStatus.OPTIMAL if best.converged else SolveStatus.FEASIBLE
+        return self._result(req, best, status, t_start, stats, path.position_m, paper_slots, "")
+
+    def _refine(self, req: PlanRequest, coarse: _Attempt, slots: int, step: int, stats: dict) -> _Attempt:
+        """Re-solve on the fine grid and search the last coarse interval slot by slot."""
+        fine = self.fine
+        assert fine is not None
+        m = fine.interval_slots
+        n_hi = slots // m
+        att = self._probe(req, fine, n_hi, coarse.trajectory.position_m, n_hi, fine.max_iterations, False)
+        stats["iterations"] += att.iterations
+        stats["probes"].append((n_hi * m, att.feasible))
+        if not att.feasible:
+            return coarse
+        best, lo, hi = att, max(0, n_hi - step // m - 1), n_hi
         while hi - lo > 1:
             mid = (lo + hi) // 2
-            prob = self.problem(best_n)
-            ref, states = self._reference(prob, mid, best.trajectory.position_m, self.mission.planner.slot_s)
-            att = self._sca(req, prob, mid, ref, prob.guess(states, np.zeros((prob.n, 3))), cfg.max_iterations)
-            total_iter += att.iterations
-            probes.append((mid, att.feasible))
-            if att.feasible:
-                hi, best = mid, att
+            a = self._probe(req, fine, mid, best.trajectory.position_m, n_hi, fine.max_iterations, False)
+            stats["iterations"] += a.iterations
+            stats["probes"].append((mid * m, a.feasible))
+            if a.feasible:
+                hi, best = mid, a
             else:
                 lo = mid
-        status = SolveStatus.OPTIMAL if best.converged else SolveStatus.FEASIBLE
-        return self._result(req, best, status, t_start, total_iter, path.position_m, paper_slots, "",
-                            tuple(probes))  # fmt: skip
+        return best
 
     def replan(self, req: PlanRequest, previous: Plan) -> Plan:
         """Warm replan: the previous plan, shifted to ``req.t0_s``, as reference and guess.
 
-        Keeps the previous arrival time (a few SCA iterations); if that fails,
-        falls back to a cold plan; if that fails too, returns the previous plan
-        with status ``fallback``.
+        Keeps the previous arrival time (real-time iteration: ``warm_iterations``
+        SCA steps per replan, the SCA carrying on across replans); if that is not
+        verified feasible, plans cold; if that fails too, returns the previous
+        plan with status ``fallback``.
         """
         t_start = time.perf_counter()
-        dt = self.mission.planner.slot_s
+        cfg = self.coarse
         elapsed = req.t0_s - previous.t0_s
         remaining_s = previous.trajectory.duration_s - elapsed
-        active = max(1, intervals_for(max(remaining_s, self.interval_s), self.mission, self.config))
-        prob = self.problem(active)
-        t_prev = elapsed + np.arange(active * self.config.interval_slots + 1) * dt
-        shifted = np.array([previous.trajectory.sample(t).position_m for t in t_prev])
-        ref, states = self._reference(prob, active, shifted, dt)
-        # guess: previous states sampled at the new interval boundaries
-        tb = elapsed + np.arange(prob.n + 1) * prob.h_s
-        for k, t in enumerate(tb):
+        active = max(1, intervals_for(max(remaining_s, 0.0), self.mission, cfg))
+        prob = self.problem(cfg, active)
+        t_prev = elapsed + prob.point_times_s()
+        ref = np.array([previous.trajectory.sample(t).position_m for t in t_prev])
+        ref[prob.point_times_s() > active * prob.h_s + 1e-9] = np.asarray(self.mission.uav.end_m)
+        states = np.zeros((prob.n + 1, 9))
+        for k, t in enumerate(elapsed + np.arange(prob.n + 1) * prob.h_s):
             s = previous.trajectory.sample(t)
             states[k] = np.concatenate([s.position_m, s.velocity_m_s, s.acceleration_m_s2])
-        att = self._sca(req, prob, active, ref, prob.guess(states, np.zeros((prob.n, 3))), self.warm_iterations)
+        stats: dict = {"iterations": 0, "probes": [(active * cfg.interval_slots, False)]}
+        att = self._sca(req, prob, active, ref, prob.guess(states, np.zeros((prob.n, 3))), self.warm_iterations,
+                        True)  # fmt: skip
+        stats["iterations"] = att.iterations
         if att.feasible:
-            return self._result(req, att, SolveStatus.FEASIBLE, t_start, att.iterations, previous.initial_path_m,
-                                previous.paper_slots, "warm", ((active, True),))  # fmt: skip
-        log.info("%s: warm replan infeasible (%s); planning cold", self.name, att.reason)
+            stats["probes"] = [(active * cfg.interval_slots, True)]
+            return self._result(req, att, SolveStatus.FEASIBLE, t_start, stats, previous.initial_path_m,
+                                previous.paper_slots, "warm")  # fmt: skip
+        log.info("%s: warm replan not verified (%s); planning cold", self.name, att.reason)
         cold = self.plan(req)
         if cold.usable:
             return replace(cold, solve_time_s=time.perf_counter() - t_start)
         return fallback(previous, req, time.perf_counter() - t_start, cold.detail)
+
+
+def warp(path_m: np.ndarray, dt_s: float, duration_s: float, speed_m_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Re-time a path (K+1, 3) sampled every dt to last ``duration_s``.
+
+    Each slot's duration is scaled by f_k = max(|v_k| / speed, c) (capped at 1
+    when shrinking), with c found by bisection so the durations sum to the new
+    duration: slow stretches (collection, turns) give up time first and fast
+    ones keep ≤ ``speed``. Longer durations scale uniformly. Returns the new
+    times (K+1,) and the same positions.
+    """
+    k = path_m.shape[0] - 1
+    old = k * dt_s
+    if k == 0:
+        return np.array([0.0]), path_m.copy()
+    if duration_s >= old:
+        return np.arange(k + 1) * dt_s * duration_s / old, path_m
+    step = np.linalg.norm(np.diff(path_m, axis=0), axis=1) / dt_s
+    need = np.minimum(step / speed_m_s, 1.0)
+    if float(np.sum(need)) * dt_s >= duration_s:  # cannot keep the speed: scale uniformly
+        return np.arange(k + 1) * dt_s * duration_s / old, path_m
+    lo, hi = 0.0, 1.0
+    for _ in range(50):
+        c = 0.5 * (lo + hi)
+        if float(np.sum(np.maximum(need, c))) * dt_s > duration_s:
+            hi = c
+        else:
+            lo = c
+    f = np.maximum(need, lo)
+    t = np.concatenate([[0.0], np.cumsum(f * dt_s)])
+    return t * duration_s / t[-1], path_m
 
 
 def fallback(previous: Plan, req: PlanRequest, solve_time_s: float, why: str) -> Plan:
@@ -298,16 +390,22 @@ def fallback(previous: Plan, req: PlanRequest, solve_time_s: float, why: str) ->
 
 PLANNERS = ("cfc-sca", "cfc-sca-fast")
 
+#: The coarse grid: 1 s intervals checked at ends and midpoints. Margins cover
+#: what can happen between check points: speed a·h/16, chord sagitta, the
+#: quadrature of the data sum.
+FAST_GRID = ScaConfig(interval_slots=10, midpoints=True, speed_margin_m_s=0.35, obstacle_margin_m=0.8,
+                      altitude_margin_m=0.25, rate_margin=0.03, data_margin=0.02, max_iterations=8)  # fmt: skip
+#: The paper's grid: one interval per slot, every slot checked, no margins needed.
+PAPER_GRID = ScaConfig(interval_slots=1, midpoints=False, max_iterations=4)
+
 
 def make_planner(name: str, mission: Mission) -> Planner:
     """A planner by name (see :data:`PLANNERS`)."""
     if name == "cfc-sca":
-        return CfcScaPlanner(mission, name, ScaConfig())
+        return CfcScaPlanner(mission, name, FAST_GRID, PAPER_GRID)
     if name == "cfc-sca-fast":
-        cfg = ScaConfig(interval_slots=5, midpoints=True, speed_margin_m_s=0.25, obstacle_margin_m=0.6,
-                        rate_margin=0.03, data_margin=0.02)  # fmt: skip
-        return CfcScaPlanner(mission, name, cfg)
+        return CfcScaPlanner(mission, name, FAST_GRID)
     raise PlannerError(f"unknown planner {name!r} (expected one of {', '.join(PLANNERS)})")
 
 
-__all__ = ["CfcScaPlanner", "KinematicState", "PLANNERS", "Planner", "PlannerError", "fallback", "make_planner"]
+__all__ = ["CfcScaPlanner", "PLANNERS", "Planner", "PlannerError", "fallback", "make_planner"]
