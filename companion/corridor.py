@@ -74,9 +74,7 @@ def corridor_rate_bps(req: PlanRequest, node: int, uav_m: np.ndarray, t_s: np.nd
     t = np.broadcast_to(np.asarray(t_s, dtype=float), (uav_m.shape[0],))
     node_m = req.node_positions_m(t)[:, node, :]
     jam_m = req.jammer_positions_m(t)
-    return radio.expected_rate_bps(
-        req.channel, uav_m, node_m, req.node_power_w[node], jam_m, req.jammer_power_w
-    )
+    return radio.expected_rate_bps(req.channel, uav_m, node_m, req.node_power_w[node], jam_m, req.jammer_power_w)
 
 
 def _boundary(req: PlanRequest, node: int, a: np.ndarray, b: np.ndarray, t_s: float,
@@ -88,7 +86,7 @@ def _boundary(req: PlanRequest, node: int, a: np.ndarray, b: np.ndarray, t_s: fl
     want = inside if entering else ~inside
     idx = np.flatnonzero(want)
     if idx.size == 0:
-        return b.copy() if entering else b.copy()
+        return b.copy()
     i = int(idx[0])
     if i == 0:
         return a.copy()
@@ -176,7 +174,9 @@ def build_legs(req: PlanRequest) -> tuple[list[Leg], tuple[int, ...]]:
         k2 = max(math.ceil(k_data * share2), transit_slots(d2, req) if d2 > 0 else 0)
         k3 = max(k_data - math.ceil(k_data * share2), transit_slots(d3, req) if d3 > 0 else 0)
         if float(np.linalg.norm(w2 - here)) > 1e-6:
-            legs.append(Leg(LegKind.TRANSIT, np.array([here, w2]), transit_slots(float(np.linalg.norm(w2 - here)), req)))
+            legs.append(
+                Leg(LegKind.TRANSIT, np.array([here, w2]), transit_slots(float(np.linalg.norm(w2 - here)), req))
+            )
         legs.append(Leg(LegKind.COLLECT, np.array([w2, w3]), max(k2, 1), n))
         legs.append(Leg(LegKind.COLLECT, np.array([w3, w4]), max(k3, 1), n))
         t_here = t_arr + (k2 + k3) * dt

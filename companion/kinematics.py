@@ -74,9 +74,7 @@ class Trajectory:
         return int(self.jerk_m_s3.shape[0])
 
     def state(self, k: int) -> KinematicState:
-        return KinematicState(
-            self.position_m[k].copy(), self.velocity_m_s[k].copy(), self.acceleration_m_s2[k].copy()
-        )
+        return KinematicState(self.position_m[k].copy(), self.velocity_m_s[k].copy(), self.acceleration_m_s2[k].copy())
 
     def sample(self, t_s: float) -> KinematicState:
         """Exact state at time t (s from start); clamped to [0, duration]."""
@@ -112,9 +110,7 @@ def rest_to_rest_time_s(distance_m: float, max_speed_m_s: float, max_accel_m_s2:
     return 2.0 * math.sqrt(d / max_accel_m_s2)
 
 
-def trapezoid_distance_m(
-    t_s: np.ndarray, distance_m: float, max_speed_m_s: float, max_accel_m_s2: float
-) -> np.ndarray:
+def trapezoid_distance_m(t_s: np.ndarray, distance_m: float, max_speed_m_s: float, max_accel_m_s2: float) -> np.ndarray:
     """Arc length reached at times t on the rest-to-rest trapezoidal profile."""
     d, vm, am = max(float(distance_m), 0.0), max_speed_m_s, max_accel_m_s2
     total = rest_to_rest_time_s(d, vm, am)

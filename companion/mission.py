@@ -256,10 +256,7 @@ class _Reader:
         if (
             not isinstance(value, list)
             or len(value) != n
-            or not all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-                for v in value
-            )
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)
         ):
             self.fail(f"expected an array of {n} finite numbers, got {value!r}", key)
         return tuple(float(v) for v in value)

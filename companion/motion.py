@@ -89,9 +89,7 @@ class RandomWalk:
         turns = self._rng.standard_normal(n) * self._sigma * np.sqrt(self.DT_S)
         headings = self._heading + np.cumsum(turns)
         self._heading = float(headings[-1])
-        steps = self._speed * self.DT_S * np.stack(
-            [np.cos(headings), np.sin(headings), np.zeros(n)], axis=1
-        )
+        steps = self._speed * self.DT_S * np.stack([np.cos(headings), np.sin(headings), np.zeros(n)], axis=1)
         self._path = np.vstack([self._path, self._path[-1] + np.cumsum(steps, axis=0)])
 
     def position_m(self, t_s: np.ndarray) -> np.ndarray:
@@ -123,7 +121,5 @@ def truth_models(mission: Mission) -> tuple[list[MotionModel], list[MotionModel]
     children = mission.rng().spawn(len(mission.nodes) + len(mission.jammers))
     nodes = [from_mission(n.position_m, n.motion, children[i]) for i, n in enumerate(mission.nodes)]
     off = len(mission.nodes)
-    jammers = [
-        from_mission(j.position_m, j.motion, children[off + i]) for i, j in enumerate(mission.jammers)
-    ]
+    jammers = [from_mission(j.position_m, j.motion, children[off + i]) for i, j in enumerate(mission.jammers)]
     return nodes, jammers

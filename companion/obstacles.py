@@ -80,7 +80,9 @@ def correct_points(points_m: np.ndarray, obstacles: tuple[Obstacle, ...], safe_d
             w = np.array([q[0], q[1], 0.5 * (a[2] + b[2])])
             w[:2] = c + normal * (hit.radius_m + need)
             for _ in range(10_000):  # the search of Algorithm 2, step λ outward
-                if not (_blocks(hit, a, w, safe_distance_m - margin_m) or _blocks(hit, w, b, safe_distance_m - margin_m)):
+                if not (
+                    _blocks(hit, a, w, safe_distance_m - margin_m) or _blocks(hit, w, b, safe_distance_m - margin_m)
+                ):
                     break
                 w[:2] += normal * step_m
             pts.insert(i + 1, w)

@@ -27,7 +27,7 @@ from companion.mission import Mission
 from companion.obstacles import correct
 from companion.plan import Plan, expected_bits
 from companion.safety import violations
-from companion.sca import ConvexSubproblem, ScaConfig, SolveStatus, SubSolution, Subproblem, intervals_for
+from companion.sca import ConvexSubproblem, ScaConfig, SolveStatus, Subproblem, SubSolution, intervals_for
 from companion.scene import PlanRequest
 
 log = logging.getLogger(__name__)
@@ -89,22 +89,47 @@ class CfcScaPlanner:
         self._problems: dict[tuple[int, int], ConvexSubproblem] = {}
 
     # ---------------------------------------------------------------- helpers
-    def problem(self, config: ScaConfig, intervals: int) -> ConvexSubproblem:
-        """A built subproblem with at least ``intervals`` intervals (cached)."""
+    def problem(self, config: ScaConfig, intervals: int, reuse_any: bool = False) -> ConvexSubproblem:
+        """A built subproblem with at least ``intervals`` intervals (cached).
+
+        A cached one is reused when it is not much larger (padding costs solve
+        time), or whenever one fits with ``reuse_any`` (replans: building costs
+        far more than padding).
+        """
         key = config.interval_slots
         fits = [n for (m, n) in self._problems if m == key and n >= intervals]
-        if fits and min(fits) <= 1.6 * intervals + 10:
+        if fits and (reuse_any or min(fits) <= 1.6 * intervals + 10):
             return self._problems[(key, min(fits))]
-        size = int(math.ceil(intervals * 1.1)) + 2
+        size = math.ceil(intervals * 1.1) + 2
         prob = ConvexSubproblem(self.mission, size, config)
         log.debug("built %s subproblem (%d × %d slots) in %.3f s", self.name, size, key, prob.build_time_s)
         self._problems[(key, size)] = prob
         return prob
 
-    def prepare(self, horizon_s: float) -> float:
-        """Build the subproblems for a horizon ahead of time; returns the seconds spent."""
+    def prepare(self, req: PlanRequest) -> float:
+        """Build the subproblem a cold plan from ``req`` needs; returns the seconds spent.
+
+        The size is the initial path's K (the paper's), the upper end of the
+        minimum-time search. Building is pure computation but takes seconds, so
+        the companion does it before flight.
+        """
         t0 = time.perf_counter()
-        self.problem(self.coarse, intervals_for(horizon_s, self.mission, self.coarse))
+        path = correct(initial_path(req), req)
+        self.problem(self.coarse, intervals_for(path.slots * self.mission.planner.slot_s, self.mission, self.coarse))
+        return time.perf_counter() - t0
+
+    def prepare_replans(self, plan: Plan, ratio: float = 1.6) -> float:
+        """Build a ladder of smaller subproblems for the replans along ``plan``.
+
+        Replans reuse the smallest built problem that fits (building one costs
+        more than a solve), so a ladder of sizes, each ``ratio`` × the next,
+        bounds the padding. Returns the seconds spent; call it before flight.
+        """
+        t0 = time.perf_counter()
+        n = intervals_for(plan.trajectory.duration_s, self.mission, self.coarse)
+        while n >= 4:
+            self.problem(self.coarse, n)
+            n = int(n / ratio)
         return time.perf_counter() - t0
 
     def _subproblem(self, req: PlanRequest, prob: ConvexSubproblem, active: int, ref: np.ndarray) -> Subproblem:
@@ -220,7 +245,7 @@ class CfcScaPlanner:
         best_n = n_hi
         last: _Attempt | None = None
         for grow in (1.0, 1.3, 1.7):  # the upper end first, widened if the SCA cannot meet it
-            n = int(math.ceil(n_hi * grow))
+            n = math.ceil(n_hi * grow)
             att = self._probe(req, cfg, n, path_m, n, cfg.max_iterations, True)
             stats["iterations"] += att.iterations
             stats["probes"].append((n * cfg.interval_slots, att.feasible))
@@ -271,7 +296,7 @@ class CfcScaPlanner:
         paper_slots = path.slots
         stats: dict = {"iterations": 0, "probes": []}
         n_hi = intervals_for(paper_slots * dt, self.mission, cfg)
-        n_lo = max(0, int(math.floor(_remaining_lower_bound_s(req) / (cfg.interval_slots * dt))) - 1)
+        n_lo = max(0, math.floor(_remaining_lower_bound_s(req) / (cfg.interval_slots * dt)) - 1)
         best, best_n, last = self._search(req, cfg, path.position_m, n_hi, n_lo, stats)
         if best is None:
             log.warning("%s: no feasible plan (%s)", self.name, last.reason)
@@ -322,7 +347,7 @@ class CfcScaPlanner:
         elapsed = req.t0_s - previous.t0_s
         remaining_s = previous.trajectory.duration_s - elapsed
         active = max(1, intervals_for(max(remaining_s, 0.0), self.mission, cfg))
-        prob = self.problem(cfg, active)
+        prob = self.problem(cfg, active, reuse_any=True)
         t_prev = elapsed + prob.point_times_s()
         ref = np.array([previous.trajectory.sample(t).position_m for t in t_prev])
         ref[prob.point_times_s() > active * prob.h_s + 1e-9] = np.asarray(self.mission.uav.end_m)
@@ -379,7 +404,7 @@ def warp(path_m: np.ndarray, dt_s: float, duration_s: float, speed_m_s: float) -
 def fallback(previous: Plan, req: PlanRequest, solve_time_s: float, why: str) -> Plan:
     """The previous plan from ``req.t0_s`` on, flagged ``fallback``."""
     elapsed = req.t0_s - previous.t0_s
-    k0 = int(round(elapsed / previous.trajectory.slot_s)) if previous.trajectory.slots else 0
+    k0 = round(elapsed / previous.trajectory.slot_s) if previous.trajectory.slots else 0
     k0 = min(max(k0, 0), previous.trajectory.slots)
     tr = previous.trajectory
     shifted = Trajectory(tr.t_s[k0:] - tr.t_s[k0], tr.position_m[k0:], tr.velocity_m_s[k0:],
@@ -408,4 +433,4 @@ def make_planner(name: str, mission: Mission) -> Planner:
     raise PlannerError(f"unknown planner {name!r} (expected one of {', '.join(PLANNERS)})")
 
 
-__all__ = ["CfcScaPlanner", "PLANNERS", "Planner", "PlannerError", "fallback", "make_planner"]
+__all__ = ["PLANNERS", "CfcScaPlanner", "Planner", "PlannerError", "fallback", "make_planner"]

@@ -48,9 +48,7 @@ def _f_q(dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
     f = np.eye(6)
     f[:3, 3:] = dt * np.eye(3)
     i3 = np.eye(3)
-    qm = np.block(
-        [[dt**3 / 3.0 * i3, dt**2 / 2.0 * i3], [dt**2 / 2.0 * i3, dt * i3]]
-    ) * q
+    qm = np.block([[dt**3 / 3.0 * i3, dt**2 / 2.0 * i3], [dt**2 / 2.0 * i3, dt * i3]]) * q
     return f, qm
 
 

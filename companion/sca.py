@@ -79,7 +79,8 @@ class ScaConfig:
     jerk_weight: float = 0.01
     speed_weight: float = 0.0
     slack_weight: float = 1e4
-    solver_max_iter: int = 80
+    solver_max_iter: int = 50
+    fallback_max_iter: int = 150
     solver_tol: float = 1e-4
 
 
@@ -313,12 +314,14 @@ class ConvexSubproblem:
                 opts.update({"structure_detection": "auto", "fatrop.print_level": 0,
                              "fatrop.max_iter": cfg.solver_max_iter, "fatrop.tol": cfg.solver_tol})  # fmt: skip
             else:
-                opts.update({"ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": cfg.solver_max_iter,
+                opts.update({"ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": cfg.fallback_max_iter,
                              "ipopt.tol": cfg.solver_tol, "ipopt.mu_strategy": "adaptive"})  # fmt: skip
             self._opti.solver(solver, opts)
             par = self._par
             self._functions[solver] = self._opti.to_function(
-                f"sca_{solver}", [par[k] for k in self._par_names] + [self._X, self._U], [self._X, self._U, self._opti.f]
+                f"sca_{solver}",
+                [par[k] for k in self._par_names] + [self._X, self._U],
+                [self._X, self._U, self._opti.f],
             )
         return self._functions[solver]
 
@@ -419,4 +422,3 @@ class ConvexSubproblem:
 
 def intervals_for(duration_s: float, mission: Mission, config: ScaConfig) -> int:
     return max(1, math.ceil(duration_s / (config.interval_slots * mission.planner.slot_s) - 1e-9))
-

@@ -1,0 +1,114 @@
+"""The ``corridor`` command line. Errors become one line on stderr and an exit code.
+
+Exit codes: 0 success, 1 the job ran but did not succeed (no feasible plan),
+2 bad input (mission file, arguments).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+
+
+def _mission(path: str, power_mw: float | None = None):
+    from companion.mission import Mission
+
+    mission = Mission.from_file(path)
+    return mission.with_node_power(power_mw) if power_mw is not None else mission
+
+
+def _write_json(path: str, data: object) -> None:
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(data, indent=1) + "\n", encoding="utf-8")
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    from companion.planners import make_planner
+    from companion.scene import PlanRequest
+
+    mission = _mission(args.mission, args.node_power_mw)
+    planner = make_planner(args.planner, mission)
+    req = PlanRequest.initial(mission, oracle=args.oracle)
+    plan = planner.plan(req)
+    if args.out:
+        _write_json(args.out, plan.to_json(mission))
+    ratio = plan.mission_time_s / plan.lower_bound_s
+    print(f"mission      {mission.name} ({args.mission})")
+    print(f"planner      {plan.planner}{' (oracle)' if args.oracle else ''}, node power "
+          f"{', '.join(f'{n.id} {n.power_mw:g} mW' for n in mission.nodes)}")  # fmt: skip
+    print(f"status       {plan.status.value}{': ' + plan.detail if plan.detail else ''}")
+    print(f"mission time {plan.mission_time_s:.1f} s = {ratio:.3f} × lower bound {plan.lower_bound_s:.1f} s "
+          f"(K = {plan.trajectory.slots} slots; the paper's K from the initial path: {plan.paper_slots})")  # fmt: skip
+    for node, got, need in zip(mission.nodes, plan.expected_bits, plan.required_bits, strict=True):
+        print(f"data         {node.id}: {got / 1e3:.1f} kbit expected of {need / 1e3:.1f} kbit")
+    speed = np.linalg.norm(plan.trajectory.velocity_m_s, axis=1).max()
+    accel = np.linalg.norm(plan.trajectory.acceleration_m_s2, axis=1).max()
+    print(f"limits       max speed {speed:.2f} m/s, max accel {accel:.2f} m/s², altitude "
+          f"{plan.trajectory.position_m[:, 2].min():.1f}–{plan.trajectory.position_m[:, 2].max():.1f} m")  # fmt: skip
+    print(f"solver       {plan.iterations} SCA iterations in {plan.solve_time_s:.2f} s")
+    if args.out:
+        print(f"wrote        {args.out}")
+    return EXIT_OK if plan.usable else EXIT_FAILED
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from companion import bench
+
+    mission = _mission(args.mission, args.node_power_mw)
+    result = bench.run(mission, args.planner, args.max_replans)
+    print(json.dumps(result, indent=1))
+    return EXIT_OK if result["status"] in ("optimal", "feasible") else EXIT_FAILED
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from companion.planners import PLANNERS
+
+    parser = argparse.ArgumentParser(prog="corridor", description="UAV data collection through jammed corridors.")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("plan", help="one plan from the mission's start state")
+    p.add_argument("mission", help="mission TOML file")
+    p.add_argument("--planner", default="cfc-sca", choices=PLANNERS)
+    p.add_argument("--oracle", action="store_true", help="give the planner the true motion of nodes and jammers")
+    p.add_argument("--node-power-mw", type=float, default=None, help="override every node's power (mW)")
+    p.add_argument("--out", default=None, help="write the plan JSON here")
+    p.set_defaults(func=cmd_plan)
+
+    b = sub.add_parser("bench", help="planner latency: cold plan and warm replans (JSON on stdout)")
+    b.add_argument("mission")
+    b.add_argument("--planner", default="cfc-sca-fast", choices=PLANNERS)
+    b.add_argument("--node-power-mw", type=float, default=None)
+    b.add_argument("--max-replans", type=int, default=200)
+    b.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = [logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)]
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    from companion.mission import MissionError
+    from companion.planners import PlannerError
+
+    try:
+        return int(args.func(args))
+    except (MissionError, PlannerError) as exc:
+        print(f"corridor: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("corridor: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
