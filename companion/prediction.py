@@ -40,7 +40,7 @@ class Track:
 class TrackerConfig:
     """Process noise: white acceleration of spectral density ``accel_psd`` (m²/s³)."""
 
-    accel_psd: float = 0.05
+    accel_psd: float = 0.01
     ground: bool = True  # ground entities stay at z = 0
 
 

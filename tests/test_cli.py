@@ -1,0 +1,63 @@
+"""The command line as a user runs it."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+from checks import violations
+from conftest import MISSIONS, mission_dict
+
+from companion import bench
+from companion.mission import Mission
+
+PLAN_FIELDS = {"mission", "planner", "status", "slot_s", "t_s", "position_m", "velocity_m_s", "acceleration_m_s2",
+               "jerk_m_s3", "expected_bits", "initial_path_m", "iterations", "solve_time_s", "mission_time_s",
+               "lower_bound_s"}  # fmt: skip
+
+
+def corridor(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "companion.cli", *args], capture_output=True, text=True)
+
+
+def test_plan_writes_the_design_json(tmp_path: Path) -> None:
+    out = tmp_path / "plan.json"
+    proc = corridor("plan", str(MISSIONS / "reference.toml"), "--planner", "cfc-sca-fast", "--node-power-mw", "200",
+                    "--out", str(out))  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "× lower bound" in proc.stdout and "n1:" in proc.stdout
+    plan = json.loads(out.read_text())
+    assert PLAN_FIELDS <= set(plan)
+    k = len(plan["jerk_m_s3"])
+    assert len(plan["t_s"]) == len(plan["position_m"]) == k + 1
+    assert plan["status"] in ("optimal", "feasible")
+    # without --oracle the planner only knew the initial positions: the plan meets
+    # the limits, and its data claim is for static nodes/jammers
+    truth = mission_dict(MISSIONS / "reference.toml", 200.0)
+    static = json.loads(json.dumps(truth))
+    for entity in static["nodes"] + static["jammers"]:
+        entity["motion"] = {"kind": "static"}
+    assert violations(static, plan) == []
+
+
+def test_plan_that_cannot_be_made_exits_1(tmp_path: Path) -> None:
+    proc = corridor("plan", str(MISSIONS / "reference.toml"), "--planner", "cfc-sca-fast", "--node-power-mw", "0.0001")
+    assert proc.returncode == 1
+    assert "failed" in proc.stdout
+
+
+def test_missing_file_is_exit_2() -> None:
+    proc = corridor("plan", "no/such/mission.toml")
+    assert proc.returncode == 2 and "cannot read" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_bench_reports_cold_and_warm() -> None:
+    result = bench.run(Mission.from_file(MISSIONS / "reference.toml"), "cfc-sca-fast", max_replans=3)
+    assert result["status"] in ("optimal", "feasible")
+    assert result["warm_replans"] == 3
+    assert all(math.isfinite(result["warm_ms"][k]) and result["warm_ms"][k] > 0 for k in ("p50", "p95", "max"))
+    assert result["K"] < result["paper_K"] and result["cold_s"] > 0
+    assert sum(result["warm_status"].values()) == 3

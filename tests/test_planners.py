@@ -1,0 +1,96 @@
+"""Planners: every implementation against the protocol, and oracle plans checked
+by the independent code in ``checks.py`` (not the optimizer's constraints)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from checks import expected_data_bits, violations
+from conftest import MISSIONS, mission_dict
+
+from companion.mission import Mission
+from companion.planners import PLANNERS, Planner, make_planner
+from companion.sca import SolveStatus
+from companion.scene import PlanRequest
+
+REFERENCE = MISSIONS / "reference.toml"
+
+
+@pytest.fixture(scope="module")
+def reference() -> Mission:
+    return Mission.from_file(REFERENCE)
+
+
+@pytest.fixture(scope="module", params=PLANNERS)
+def planned(request: pytest.FixtureRequest, reference: Mission) -> tuple[Planner, PlanRequest, object]:
+    planner = make_planner(request.param, reference)
+    req = PlanRequest.initial(reference, oracle=True)
+    return planner, req, planner.plan(req)
+
+
+def test_protocol_plan(planned: tuple) -> None:
+    planner, req, plan = planned
+    assert isinstance(planner, Planner)
+    assert plan.planner == planner.name
+    assert plan.status in (SolveStatus.OPTIMAL, SolveStatus.FEASIBLE), plan.detail
+    data = plan.to_json(req.mission)
+    assert violations(mission_dict(REFERENCE), data) == []
+    assert plan.lower_bound_s <= plan.mission_time_s <= plan.paper_slots * 0.1 + 1e-9
+    assert plan.iterations >= 1 and plan.solve_time_s > 0.0
+
+
+def test_protocol_replan_continues_from_the_given_state(planned: tuple) -> None:
+    planner, req, plan = planned
+    t = 5.0
+    state = plan.trajectory.sample(t)
+    warm_req = replace(req, start=state, t0_s=t)
+    new = planner.replan(warm_req, plan)
+    assert new.usable, new.detail
+    np.testing.assert_allclose(new.trajectory.position_m[0], state.position_m, atol=1e-9)
+    np.testing.assert_allclose(new.trajectory.velocity_m_s[0], state.velocity_m_s, atol=1e-9)
+    np.testing.assert_allclose(new.trajectory.acceleration_m_s2[0], state.acceleration_m_s2, atol=1e-9)
+    assert new.t0_s == t
+    # the new plan flies on to the end at rest within the limits
+    bad = [v for v in violations(mission_dict(REFERENCE), new.to_json(req.mission)) if "start" not in v]
+    assert [v for v in bad if not v.startswith("node")] == []
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("power_mw", [100.0, 200.0, 500.0])
+def test_oracle_reference_plan_meets_every_constraint(power_mw: float) -> None:
+    mission = Mission.from_file(REFERENCE).with_node_power(power_mw)
+    plan = make_planner("cfc-sca", mission).plan(PlanRequest.initial(mission, oracle=True))
+    assert plan.usable, plan.detail
+    data = plan.to_json(mission)
+    truth = mission_dict(REFERENCE, power_mw)
+    assert violations(truth, data) == []
+    # the planner's own bookkeeping agrees with the independent channel code
+    assert expected_data_bits(truth, data)["n1"] == pytest.approx(data["expected_bits"]["n1"], rel=1e-9)
+    # and the minimum-time search beat the paper's K
+    assert plan.trajectory.slots < plan.paper_slots
+
+
+@pytest.mark.slow
+def test_oracle_multi_node_plan_meets_every_constraint() -> None:
+    path = MISSIONS / "multi-node.toml"
+    mission = Mission.from_file(path)
+    plan = make_planner("cfc-sca", mission).plan(PlanRequest.initial(mission, oracle=True))
+    assert plan.usable, plan.detail
+    assert violations(mission_dict(path), plan.to_json(mission)) == []
+
+
+def test_impossible_mission_fails_and_is_not_usable(reference: Mission) -> None:
+    # a node too weak to ever clear the threshold near its jammers
+    mission = reference.with_node_power(1e-4)
+    plan = make_planner("cfc-sca-fast", mission).plan(PlanRequest.initial(mission, oracle=True))
+    assert plan.status is SolveStatus.FAILED and not plan.usable
+    assert plan.detail
+
+
+def test_unknown_planner_is_a_clear_error(reference: Mission) -> None:
+    from companion.planners import PlannerError
+
+    with pytest.raises(PlannerError, match="unknown planner"):
+        make_planner("teleport", reference)
