@@ -28,8 +28,9 @@ def segment(plan: Plan, t_from_s: float, t_to_s: float) -> Trajectory:
     k0 = min(max(round((t_from_s - plan.t0_s) / tr.slot_s), 0), tr.slots)
     k1 = min(max(round((t_to_s - plan.t0_s) / tr.slot_s), k0), tr.slots)
     sl = slice(k0, k1 + 1)
-    return Trajectory(tr.t_s[sl] - tr.t_s[k0], tr.position_m[sl], tr.velocity_m_s[sl], tr.acceleration_m_s2[sl],
-                      tr.jerk_m_s3[k0:k1])  # fmt: skip
+    return Trajectory(
+        tr.t_s[sl] - tr.t_s[k0], tr.position_m[sl], tr.velocity_m_s[sl], tr.acceleration_m_s2[sl], tr.jerk_m_s3[k0:k1]
+    )
 
 
 def _percentiles_ms(values_s: list[float]) -> dict[str, float]:

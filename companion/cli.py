@@ -9,7 +9,9 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -42,17 +44,23 @@ def cmd_plan(args: argparse.Namespace) -> int:
         _write_json(args.out, plan.to_json(mission))
     ratio = plan.mission_time_s / plan.lower_bound_s
     print(f"mission      {mission.name} ({args.mission})")
-    print(f"planner      {plan.planner}{' (oracle)' if args.oracle else ''}, node power "
-          f"{', '.join(f'{n.id} {n.power_mw:g} mW' for n in mission.nodes)}")  # fmt: skip
+    print(
+        f"planner      {plan.planner}{' (oracle)' if args.oracle else ''}, node power "
+        f"{', '.join(f'{n.id} {n.power_mw:g} mW' for n in mission.nodes)}"
+    )
     print(f"status       {plan.status.value}{': ' + plan.detail if plan.detail else ''}")
-    print(f"mission time {plan.mission_time_s:.1f} s = {ratio:.3f} × lower bound {plan.lower_bound_s:.1f} s "
-          f"(K = {plan.trajectory.slots} slots; the paper's K from the initial path: {plan.paper_slots})")  # fmt: skip
+    print(
+        f"mission time {plan.mission_time_s:.1f} s = {ratio:.3f} × lower bound {plan.lower_bound_s:.1f} s "
+        f"(K = {plan.trajectory.slots} slots; the paper's K from the initial path: {plan.paper_slots})"
+    )
     for node, got, need in zip(mission.nodes, plan.expected_bits, plan.required_bits, strict=True):
         print(f"data         {node.id}: {got / 1e3:.1f} kbit expected of {need / 1e3:.1f} kbit")
     speed = np.linalg.norm(plan.trajectory.velocity_m_s, axis=1).max()
     accel = np.linalg.norm(plan.trajectory.acceleration_m_s2, axis=1).max()
-    print(f"limits       max speed {speed:.2f} m/s, max accel {accel:.2f} m/s², altitude "
-          f"{plan.trajectory.position_m[:, 2].min():.1f}–{plan.trajectory.position_m[:, 2].max():.1f} m")  # fmt: skip
+    print(
+        f"limits       max speed {speed:.2f} m/s, max accel {accel:.2f} m/s², altitude "
+        f"{plan.trajectory.position_m[:, 2].min():.1f}–{plan.trajectory.position_m[:, 2].max():.1f} m"
+    )
     print(f"solver       {plan.iterations} SCA iterations in {plan.solve_time_s:.2f} s")
     if args.out:
         print(f"wrote        {args.out}")
@@ -66,6 +74,28 @@ def cmd_bench(args: argparse.Namespace) -> int:
     result = bench.run(mission, args.planner, args.max_replans)
     print(json.dumps(result, indent=1))
     return EXIT_OK if result["status"] in ("optimal", "feasible") else EXIT_FAILED
+
+
+def _stop_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM, so that a run ends cleanly with its files closed."""
+    stop = threading.Event()
+
+    def handler(signum: int, _frame: object) -> None:
+        logging.getLogger("corridor").info("signal %d: stopping", signum)
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from sim.app import Simulator  # the simulator is imported only by this subcommand
+
+    mission = _mission(args.mission, args.node_power_mw)
+    sim = Simulator(mission, args.mavlink or None, args.zenoh, truth_out=args.truth_out)
+    sim.run(_stop_on_signals())
+    return EXIT_OK
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -89,6 +119,19 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--node-power-mw", type=float, default=None)
     b.add_argument("--max-replans", type=int, default=200)
     b.set_defaults(func=cmd_bench)
+
+    s = sub.add_parser("sim", help="the built-in simulator (PX4-like autopilot on MAVLink, world on Zenoh)")
+    s.add_argument("mission")
+    s.add_argument(
+        "--mavlink",
+        action="append",
+        default=[],
+        help="pymavlink connection URL, repeatable (default udpout:127.0.0.1:14540)",
+    )
+    s.add_argument("--zenoh", default=None, help="Zenoh JSON5 config file (default: peer on loopback)")
+    s.add_argument("--node-power-mw", type=float, default=None)
+    s.add_argument("--truth-out", default=None, help="write ground truth (JSON lines, 50 Hz) here on exit")
+    s.set_defaults(func=cmd_sim)
     return parser
 
 

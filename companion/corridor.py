@@ -77,8 +77,7 @@ def corridor_rate_bps(req: PlanRequest, node: int, uav_m: np.ndarray, t_s: np.nd
     return radio.expected_rate_bps(req.channel, uav_m, node_m, req.node_power_w[node], jam_m, req.jammer_power_w)
 
 
-def _boundary(req: PlanRequest, node: int, a: np.ndarray, b: np.ndarray, t_s: float,
-              entering: bool) -> np.ndarray:  # fmt: skip
+def _boundary(req: PlanRequest, node: int, a: np.ndarray, b: np.ndarray, t_s: float, entering: bool) -> np.ndarray:
     """First point from a towards b where membership changes (entering or leaving)."""
     s = np.linspace(0.0, 1.0, 201)
     pts = a + s[:, None] * (b - a)
@@ -147,9 +146,11 @@ def build_legs(req: PlanRequest) -> tuple[list[Leg], tuple[int, ...]]:
     pending = [n for n in range(len(mission.nodes)) if req.remaining_bits[n] > 0.0]
     # predicted node positions at a rough arrival time, for the ordering
     t_guess = req.t0_s + np.array(
-        [rest_to_rest_time_s(float(np.linalg.norm(p - here)), u.max_speed_m_s, u.max_accel_m_s2)
-         for p in req.node_positions_m(np.array([req.t0_s]))[0]]
-    )  # fmt: skip
+        [
+            rest_to_rest_time_s(float(np.linalg.norm(p - here)), u.max_speed_m_s, u.max_accel_m_s2)
+            for p in req.node_positions_m(np.array([req.t0_s]))[0]
+        ]
+    )
     guess = np.array([req.node_positions_m(np.array([t_guess[n]]))[0, n] for n in range(len(mission.nodes))])
     sub = visit_order(here, guess[pending], end) if pending else ()
     order = tuple(pending[i] for i in sub)
@@ -161,8 +162,7 @@ def build_legs(req: PlanRequest) -> tuple[list[Leg], tuple[int, ...]]:
         for _ in range(3):
             w3 = req.node_positions_m(np.array([t_arr]))[0, n].copy()
             w3[2] = z_c
-            t_arr = t_here + rest_to_rest_time_s(float(np.linalg.norm(w3 - here)), u.max_speed_m_s,
-                                                 u.max_accel_m_s2)  # fmt: skip
+            t_arr = t_here + rest_to_rest_time_s(float(np.linalg.norm(w3 - here)), u.max_speed_m_s, u.max_accel_m_s2)
         nxt = guess[order[k + 1]].copy() if k + 1 < len(order) else end
         if k + 1 < len(order):
             nxt[2] = z_c

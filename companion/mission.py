@@ -239,8 +239,9 @@ class _Reader:
             self.fail(f"expected true or false, got {value!r}", key)
         return value
 
-    def number(self, key: str, default: Any = ..., lo: float | None = None, hi: float | None = None,
-               strict_lo: bool = False) -> float:  # fmt: skip
+    def number(
+        self, key: str, default: Any = ..., lo: float | None = None, hi: float | None = None, strict_lo: bool = False
+    ) -> float:
         value = self.raw(key, default)
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
             self.fail(f"expected a finite number, got {value!r}", key)
@@ -304,10 +305,7 @@ def _parse_motion(r: _Reader | None) -> Motion:
 
 
 def _parse_mission(r: _Reader) -> Mission:
-    r.reject_unknown(
-        {"name", "seed", "origin", "uav", "radio", "planner", "sensing", "nodes", "jammers",
-         "obstacles"}
-    )  # fmt: skip
+    r.reject_unknown({"name", "seed", "origin", "uav", "radio", "planner", "sensing", "nodes", "jammers", "obstacles"})
     o = r.table("origin", optional=True)
     origin = Origin()
     if o is not None:
@@ -319,10 +317,7 @@ def _parse_mission(r: _Reader) -> Mission:
         )
     u = r.table("uav")
     assert u is not None
-    u.reject_unknown(
-        {"start_m", "end_m", "max_speed_m_s", "max_accel_m_s2", "min_alt_m", "max_alt_m",
-         "geofence_m"}
-    )  # fmt: skip
+    u.reject_unknown({"start_m", "end_m", "max_speed_m_s", "max_accel_m_s2", "min_alt_m", "max_alt_m", "geofence_m"})
     fence_raw = u.raw("geofence_m")
     if not isinstance(fence_raw, list) or len(fence_raw) != 2:
         u.fail("expected [[xmin, ymin], [xmax, ymax]]", "geofence_m")
@@ -344,9 +339,8 @@ def _parse_mission(r: _Reader) -> Mission:
     a = r.table("radio")
     assert a is not None
     a.reject_unknown(
-        {"bandwidth_hz", "noise_psd_dbm_hz", "carrier_hz", "path_loss_exponent", "rician_k_db",
-         "min_rate_bps"}
-    )  # fmt: skip
+        {"bandwidth_hz", "noise_psd_dbm_hz", "carrier_hz", "path_loss_exponent", "rician_k_db", "min_rate_bps"}
+    )
     radio = Radio(
         bandwidth_hz=a.number("bandwidth_hz", lo=0.0, strict_lo=True),
         noise_psd_dbm_hz=a.number("noise_psd_dbm_hz", lo=-250.0, hi=0.0),

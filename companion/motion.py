@@ -34,8 +34,12 @@ class Static:
 class ConstantVelocity:
     """p(t) = p0 + v·(t − t0)."""
 
-    def __init__(self, position_m: np.ndarray | tuple[float, ...], velocity_m_s: np.ndarray | tuple[float, ...],
-                 t0_s: float = 0.0) -> None:  # fmt: skip
+    def __init__(
+        self,
+        position_m: np.ndarray | tuple[float, ...],
+        velocity_m_s: np.ndarray | tuple[float, ...],
+        t0_s: float = 0.0,
+    ) -> None:
         self._p = np.asarray(position_m, dtype=float)
         self._v = np.asarray(velocity_m_s, dtype=float)
         self._t0 = float(t0_s)
@@ -48,8 +52,9 @@ class ConstantVelocity:
 class Waypoints:
     """Straight legs at constant speed through the waypoints; optionally looping."""
 
-    def __init__(self, position_m: tuple[float, ...], waypoints_m: tuple[tuple[float, ...], ...],
-                 speed_m_s: float, loop: bool) -> None:  # fmt: skip
+    def __init__(
+        self, position_m: tuple[float, ...], waypoints_m: tuple[tuple[float, ...], ...], speed_m_s: float, loop: bool
+    ) -> None:
         pts = [np.asarray(position_m, dtype=float)] + [np.asarray(w, dtype=float) for w in waypoints_m]
         if loop:
             pts.append(pts[0])
@@ -77,8 +82,9 @@ class RandomWalk:
 
     DT_S = 0.1
 
-    def __init__(self, position_m: tuple[float, ...], speed_m_s: float, turn_sigma_rad_s: float,
-                 rng: np.random.Generator) -> None:  # fmt: skip
+    def __init__(
+        self, position_m: tuple[float, ...], speed_m_s: float, turn_sigma_rad_s: float, rng: np.random.Generator
+    ) -> None:
         self._rng = rng
         self._speed = float(speed_m_s)
         self._sigma = float(turn_sigma_rad_s)

@@ -50,8 +50,14 @@ def _blocks(ob: Obstacle, a: np.ndarray, b: np.ndarray, safe: float) -> bool:
     return d < ob.radius_m + safe
 
 
-def correct_points(points_m: np.ndarray, obstacles: tuple[Obstacle, ...], safe_distance_m: float,
-                   margin_m: float = 2.0, step_m: float = 1.0, max_passes: int = 50) -> np.ndarray:  # fmt: skip
+def correct_points(
+    points_m: np.ndarray,
+    obstacles: tuple[Obstacle, ...],
+    safe_distance_m: float,
+    margin_m: float = 2.0,
+    step_m: float = 1.0,
+    max_passes: int = 50,
+) -> np.ndarray:
     """A polyline (P, 3) corrected to clear every inflated cylinder (Algorithm 2)."""
     pts = [np.asarray(p, dtype=float).copy() for p in points_m]
     need = safe_distance_m + margin_m

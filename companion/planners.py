@@ -79,8 +79,9 @@ class CfcScaPlanner:
     without a slot-grid bisection.
     """
 
-    def __init__(self, mission: Mission, name: str, coarse: ScaConfig, fine: ScaConfig | None = None,
-                 warm_iterations: int = 1) -> None:  # fmt: skip
+    def __init__(
+        self, mission: Mission, name: str, coarse: ScaConfig, fine: ScaConfig | None = None, warm_iterations: int = 1
+    ) -> None:
         self.name = name
         self.mission = mission
         self.coarse = coarse
@@ -179,8 +180,17 @@ class CfcScaPlanner:
         jerks = np.repeat(sol.jerks[:active], prob.config.interval_slots, axis=0)
         return rollout(req.start, jerks, self.mission.planner.slot_s)
 
-    def _sca(self, req: PlanRequest, prob: ConvexSubproblem, active: int, ref: np.ndarray, guess: np.ndarray,
-             max_iterations: int, stop_when_feasible: bool, robust: bool = True) -> _Attempt:  # fmt: skip
+    def _sca(
+        self,
+        req: PlanRequest,
+        prob: ConvexSubproblem,
+        active: int,
+        ref: np.ndarray,
+        guess: np.ndarray,
+        max_iterations: int,
+        stop_when_feasible: bool,
+        robust: bool = True,
+    ) -> _Attempt:
         """Algorithm 3 at a fixed number of active intervals.
 
         Each iteration solves the subproblem linearised at the previous iterate and
@@ -198,8 +208,16 @@ class CfcScaPlanner:
             sol = prob.solve(self._subproblem(req, prob, active, ref), x0, robust)
             if not sol.ok:
                 if last is None:
-                    last = _Attempt(False, False, rollout(req.start, np.zeros((0, 3)), 1.0), np.zeros(0), it,
-                                    math.inf, None, f"subproblem {sol.status}")  # fmt: skip
+                    last = _Attempt(
+                        False,
+                        False,
+                        rollout(req.start, np.zeros((0, 3)), 1.0),
+                        np.zeros(0),
+                        it,
+                        math.inf,
+                        None,
+                        f"subproblem {sol.status}",
+                    )
                 else:
                     last.reason = f"subproblem {sol.status}"
                 break
@@ -231,15 +249,25 @@ class CfcScaPlanner:
         assert out is not None
         return out
 
-    def _probe(self, req: PlanRequest, cfg: ScaConfig, active: int, path_m: np.ndarray, size: int,
-               iterations: int, stop_when_feasible: bool, robust: bool = True) -> _Attempt:  # fmt: skip
+    def _probe(
+        self,
+        req: PlanRequest,
+        cfg: ScaConfig,
+        active: int,
+        path_m: np.ndarray,
+        size: int,
+        iterations: int,
+        stop_when_feasible: bool,
+        robust: bool = True,
+    ) -> _Attempt:
         prob = self.problem(cfg, size)
         ref, states = self._reference(prob, active, path_m)
         guess = prob.guess(states, np.zeros((prob.n, 3)))
         return self._sca(req, prob, active, ref, guess, iterations, stop_when_feasible, robust)
 
-    def _search(self, req: PlanRequest, cfg: ScaConfig, path_m: np.ndarray, n_hi: int, n_lo: int,
-                stats: dict) -> tuple[_Attempt | None, int, _Attempt]:  # fmt: skip
+    def _search(
+        self, req: PlanRequest, cfg: ScaConfig, path_m: np.ndarray, n_hi: int, n_lo: int, stats: dict
+    ) -> tuple[_Attempt | None, int, _Attempt]:
         """Smallest feasible number of intervals in (n_lo, n_hi], by bisection."""
         best: _Attempt | None = None
         best_n = n_hi
@@ -269,8 +297,17 @@ class CfcScaPlanner:
                 lo = mid
         return best, hi, best
 
-    def _result(self, req: PlanRequest, att: _Attempt, status: SolveStatus, t_start: float, stats: dict,
-                path_m: np.ndarray, paper_slots: int, detail: str) -> Plan:  # fmt: skip
+    def _result(
+        self,
+        req: PlanRequest,
+        att: _Attempt,
+        status: SolveStatus,
+        t_start: float,
+        stats: dict,
+        path_m: np.ndarray,
+        paper_slots: int,
+        detail: str,
+    ) -> Plan:
         return Plan(
             planner=self.name,
             status=status,
@@ -300,8 +337,9 @@ class CfcScaPlanner:
         best, best_n, last = self._search(req, cfg, path.position_m, n_hi, n_lo, stats)
         if best is None:
             log.warning("%s: no feasible plan (%s)", self.name, last.reason)
-            return self._result(req, last, SolveStatus.FAILED, t_start, stats, path.position_m, paper_slots,
-                                last.reason)  # fmt: skip
+            return self._result(
+                req, last, SolveStatus.FAILED, t_start, stats, path.position_m, paper_slots, last.reason
+            )
         polish = self._probe(req, cfg, best_n, best.trajectory.position_m, n_hi, cfg.max_iterations, False)
         stats["iterations"] += polish.iterations
         if polish.feasible:
@@ -356,13 +394,13 @@ class CfcScaPlanner:
             s = previous.trajectory.sample(t)
             states[k] = np.concatenate([s.position_m, s.velocity_m_s, s.acceleration_m_s2])
         stats: dict = {"iterations": 0, "probes": [(active * cfg.interval_slots, False)]}
-        att = self._sca(req, prob, active, ref, prob.guess(states, np.zeros((prob.n, 3))), self.warm_iterations,
-                        True)  # fmt: skip
+        att = self._sca(req, prob, active, ref, prob.guess(states, np.zeros((prob.n, 3))), self.warm_iterations, True)
         stats["iterations"] = att.iterations
         if att.feasible:
             stats["probes"] = [(active * cfg.interval_slots, True)]
-            return self._result(req, att, SolveStatus.FEASIBLE, t_start, stats, previous.initial_path_m,
-                                previous.paper_slots, "warm")  # fmt: skip
+            return self._result(
+                req, att, SolveStatus.FEASIBLE, t_start, stats, previous.initial_path_m, previous.paper_slots, "warm"
+            )
         log.info("%s: warm replan not verified (%s); planning cold", self.name, att.reason)
         cold = self.plan(req)
         if cold.usable:
@@ -407,10 +445,17 @@ def fallback(previous: Plan, req: PlanRequest, solve_time_s: float, why: str) ->
     k0 = round(elapsed / previous.trajectory.slot_s) if previous.trajectory.slots else 0
     k0 = min(max(k0, 0), previous.trajectory.slots)
     tr = previous.trajectory
-    shifted = Trajectory(tr.t_s[k0:] - tr.t_s[k0], tr.position_m[k0:], tr.velocity_m_s[k0:],
-                         tr.acceleration_m_s2[k0:], tr.jerk_m_s3[k0:])  # fmt: skip
-    return replace(previous, status=SolveStatus.FALLBACK, trajectory=shifted, t0_s=previous.t0_s + tr.t_s[k0],
-                   solve_time_s=solve_time_s, detail=f"kept previous plan: {why}")  # fmt: skip
+    shifted = Trajectory(
+        tr.t_s[k0:] - tr.t_s[k0], tr.position_m[k0:], tr.velocity_m_s[k0:], tr.acceleration_m_s2[k0:], tr.jerk_m_s3[k0:]
+    )
+    return replace(
+        previous,
+        status=SolveStatus.FALLBACK,
+        trajectory=shifted,
+        t0_s=previous.t0_s + tr.t_s[k0],
+        solve_time_s=solve_time_s,
+        detail=f"kept previous plan: {why}",
+    )
 
 
 PLANNERS = ("cfc-sca", "cfc-sca-fast")
@@ -418,8 +463,16 @@ PLANNERS = ("cfc-sca", "cfc-sca-fast")
 #: The coarse grid: 1 s intervals checked at ends and midpoints. Margins cover
 #: what can happen between check points: speed a·h/16, chord sagitta, the
 #: quadrature of the data sum.
-FAST_GRID = ScaConfig(interval_slots=10, midpoints=True, speed_margin_m_s=0.35, obstacle_margin_m=0.8,
-                      altitude_margin_m=0.25, rate_margin=0.03, data_margin=0.02, max_iterations=8)  # fmt: skip
+FAST_GRID = ScaConfig(
+    interval_slots=10,
+    midpoints=True,
+    speed_margin_m_s=0.35,
+    obstacle_margin_m=0.8,
+    altitude_margin_m=0.25,
+    rate_margin=0.03,
+    data_margin=0.02,
+    max_iterations=8,
+)
 #: The paper's grid: one interval per slot, every slot checked, no margins needed.
 PAPER_GRID = ScaConfig(interval_slots=1, midpoints=False, max_iterations=4)
 

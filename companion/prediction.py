@@ -29,8 +29,13 @@ class Track:
     updates: int = 0
 
     @classmethod
-    def start(cls, position_m: np.ndarray | tuple[float, ...], stamp_s: float, position_sigma_m: float = 2.0,
-              velocity_sigma_m_s: float = 3.0) -> Track:  # fmt: skip
+    def start(
+        cls,
+        position_m: np.ndarray | tuple[float, ...],
+        stamp_s: float,
+        position_sigma_m: float = 2.0,
+        velocity_sigma_m_s: float = 3.0,
+    ) -> Track:
         """A track at a first position with zero velocity and broad velocity prior."""
         cov = np.diag([position_sigma_m**2] * 3 + [velocity_sigma_m_s**2] * 3)
         return cls(np.asarray(position_m, dtype=float), np.zeros(3), cov, float(stamp_s), 1)
@@ -62,8 +67,13 @@ def propagate(track: Track, stamp_s: float, config: TrackerConfig = TrackerConfi
     return Track(x[:3], x[3:], cov, max(float(stamp_s), track.stamp_s), track.updates)
 
 
-def update(track: Track, position_m: np.ndarray, position_sigma_m: float, stamp_s: float,
-           config: TrackerConfig = TrackerConfig()) -> Track:  # fmt: skip
+def update(
+    track: Track,
+    position_m: np.ndarray,
+    position_sigma_m: float,
+    stamp_s: float,
+    config: TrackerConfig = TrackerConfig(),
+) -> Track:
     """Fuse one position report (3,) m ENU with standard deviation σ (m)."""
     pred = propagate(track, stamp_s, config)
     x = np.concatenate([pred.position_m, pred.velocity_m_s])
@@ -80,8 +90,13 @@ def update(track: Track, position_m: np.ndarray, position_sigma_m: float, stamp_
     return Track(x[:3], x[3:], cov, pred.stamp_s, track.updates + 1)
 
 
-def innovation_distance(track: Track, position_m: np.ndarray, position_sigma_m: float, stamp_s: float,
-                        config: TrackerConfig = TrackerConfig()) -> float:  # fmt: skip
+def innovation_distance(
+    track: Track,
+    position_m: np.ndarray,
+    position_sigma_m: float,
+    stamp_s: float,
+    config: TrackerConfig = TrackerConfig(),
+) -> float:
     """Mahalanobis distance of a report from the track's prediction (horizontal)."""
     pred = propagate(track, stamp_s, config)
     s = pred.covariance[:2, :2] + np.eye(2) * max(position_sigma_m, 1e-3) ** 2

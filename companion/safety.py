@@ -24,8 +24,7 @@ class Tolerance:
     rest_m_s: float = 0.01
 
 
-def violations(mission: Mission, traj: Trajectory, check_end: bool = True,
-               tol: Tolerance = Tolerance()) -> list[str]:  # fmt: skip
+def violations(mission: Mission, traj: Trajectory, check_end: bool = True, tol: Tolerance = Tolerance()) -> list[str]:
     """Every limit the trajectory breaks at its slots, as one-line strings."""
     u = mission.uav
     out: list[str] = []
@@ -42,8 +41,12 @@ def violations(mission: Mission, traj: Trajectory, check_end: bool = True,
         out.append(f"altitude [{z.min():.2f}, {z.max():.2f}] m outside [{u.min_alt_m:g}, {u.max_alt_m:g}]")
     (x0, y0), (x1, y1) = u.geofence_m
     xy = traj.position_m[:, :2]
-    if (xy[:, 0].min() < x0 - tol.position_m or xy[:, 0].max() > x1 + tol.position_m
-            or xy[:, 1].min() < y0 - tol.position_m or xy[:, 1].max() > y1 + tol.position_m):  # fmt: skip
+    if (
+        xy[:, 0].min() < x0 - tol.position_m
+        or xy[:, 0].max() > x1 + tol.position_m
+        or xy[:, 1].min() < y0 - tol.position_m
+        or xy[:, 1].max() > y1 + tol.position_m
+    ):
         out.append("leaves the geofence")
     if mission.obstacles:
         clear = clearance_m(traj.position_m, mission.obstacles, mission.planner.safe_distance_m)

@@ -192,10 +192,16 @@ class ConvexSubproblem:
             r_lb = f_r + fs_r * (s_true - s_ref) + fi_r * (i_up - i_ref)
             rate_rows.append(mask[i] * (r_lb / ch.min_rate_bps - (1.0 + cfg.rate_margin)) + elastic)
             r_lbs.append(mask[i] * r_lb)
-        obs = [half[4 * m] * w[0] + half[4 * m + 1] * w[1] + half[4 * m + 2] * w[2] - half[4 * m + 3]
-               for m in range(nm)]  # fmt: skip
-        outs = [ca.sumsqr(v), ca.vertcat(*obs) if obs else ca.SX(0, 1), ca.sumsqr(dw),
-                ca.vertcat(*rate_rows) if nn else ca.SX(0, 1), ca.vertcat(*r_lbs)]  # fmt: skip
+        obs = [
+            half[4 * m] * w[0] + half[4 * m + 1] * w[1] + half[4 * m + 2] * w[2] - half[4 * m + 3] for m in range(nm)
+        ]
+        outs = [
+            ca.sumsqr(v),
+            ca.vertcat(*obs) if obs else ca.SX(0, 1),
+            ca.sumsqr(dw),
+            ca.vertcat(*rate_rows) if nn else ca.SX(0, 1),
+            ca.vertcat(*r_lbs),
+        ]
         return ca.Function("point", [w, v, ref, nodes, jams, ratio, noise, mask, half, elastic], outs)
 
     def _build(self) -> None:
@@ -212,14 +218,21 @@ class ConvexSubproblem:
                 U.append(opti.variable(3 + nn + ppi))  # jerk, collected, elastic per point
         mids = cfg.midpoints
         par = {
-            "ref": opti.parameter(3, self.p), "nodes": opti.parameter(3 * nn, self.p),
-            "jams": opti.parameter(3 * nj, self.p), "ratio": opti.parameter(nn * nj),
-            "noise": opti.parameter(nn), "mask": opti.parameter(nn, self.p),
-            "wmask": opti.parameter(nn, self.p), "half": opti.parameter(4 * nm, self.p),
-            "lo": opti.parameter(3, n + 1), "hi": opti.parameter(3, n + 1),
-            "sigma": opti.parameter(1, n), "start": opti.parameter(9), "end": opti.parameter(3),
+            "ref": opti.parameter(3, self.p),
+            "nodes": opti.parameter(3 * nn, self.p),
+            "jams": opti.parameter(3 * nj, self.p),
+            "ratio": opti.parameter(nn * nj),
+            "noise": opti.parameter(nn),
+            "mask": opti.parameter(nn, self.p),
+            "wmask": opti.parameter(nn, self.p),
+            "half": opti.parameter(4 * nm, self.p),
+            "lo": opti.parameter(3, n + 1),
+            "hi": opti.parameter(3, n + 1),
+            "sigma": opti.parameter(1, n),
+            "start": opti.parameter(9),
+            "end": opti.parameter(3),
             "q": opti.parameter(nn),
-        }  # fmt: skip
+        }
         self._par = par
         a_mat, b_vec = transition(self.h_s)
         A = ca.DM(np.kron(a_mat, np.eye(3)))
@@ -235,9 +248,17 @@ class ConvexSubproblem:
             """Constraints of check point c; returns its masked rate bounds (nn,)."""
             nonlocal obj
             spd, obs, prox, rate, r_lb = point(
-                w, v, par["ref"][:, c], par["nodes"][:, c], par["jams"][:, c], par["ratio"], par["noise"],
-                par["mask"][:, c], par["half"][:, c], e,
-            )  # fmt: skip
+                w,
+                v,
+                par["ref"][:, c],
+                par["nodes"][:, c],
+                par["jams"][:, c],
+                par["ratio"],
+                par["noise"],
+                par["mask"][:, c],
+                par["half"][:, c],
+                e,
+            )
             opti.subject_to(spd <= vmax2)
             if nm:
                 opti.subject_to(obs >= 0)
@@ -257,8 +278,15 @@ class ConvexSubproblem:
                 sig = par["sigma"][0, k]
                 nxt_pva = x[0:9] + sig * (A @ x[0:9] + B @ jerk - x[0:9])
                 opti.subject_to(X[k + 1] == ca.vertcat(nxt_pva, dsum + collect, slack))
-                obj = obj + (cfg.accel_weight * ca.sumsqr(a) + cfg.jerk_weight * ca.sumsqr(jerk)
-                             + cfg.speed_weight * ca.sumsqr(v)) * h  # fmt: skip
+                obj = (
+                    obj
+                    + (
+                        cfg.accel_weight * ca.sumsqr(a)
+                        + cfg.jerk_weight * ca.sumsqr(jerk)
+                        + cfg.speed_weight * ca.sumsqr(v)
+                    )
+                    * h
+                )
             booked = ca.MX.zeros(nn, 1)  # data of this boundary point and the next midpoint
             if k == 0:
                 opti.subject_to(x[0:9] == par["start"])
@@ -311,11 +339,24 @@ class ConvexSubproblem:
             cfg = self.config
             opts: dict = {"expand": True, "print_time": False}
             if solver == "fatrop":
-                opts.update({"structure_detection": "auto", "fatrop.print_level": 0,
-                             "fatrop.max_iter": cfg.solver_max_iter, "fatrop.tol": cfg.solver_tol})  # fmt: skip
+                opts.update(
+                    {
+                        "structure_detection": "auto",
+                        "fatrop.print_level": 0,
+                        "fatrop.max_iter": cfg.solver_max_iter,
+                        "fatrop.tol": cfg.solver_tol,
+                    }
+                )
             else:
-                opts.update({"ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": cfg.fallback_max_iter,
-                             "ipopt.tol": cfg.solver_tol, "ipopt.mu_strategy": "adaptive"})  # fmt: skip
+                opts.update(
+                    {
+                        "ipopt.print_level": 0,
+                        "ipopt.sb": "yes",
+                        "ipopt.max_iter": cfg.fallback_max_iter,
+                        "ipopt.tol": cfg.solver_tol,
+                        "ipopt.mu_strategy": "adaptive",
+                    }
+                )
             self._opti.solver(solver, opts)
             par = self._par
             self._functions[solver] = self._opti.to_function(
@@ -336,8 +377,9 @@ class ConvexSubproblem:
         for i in range(nn):
             if sp.remaining_bits[i] <= 0.0:
                 continue
-            rate = radio.expected_rate_bps(ch, ref, sp.node_m[:, i, :], sp.node_power_w[i], sp.jammer_m,
-                                           sp.jammer_power_w)  # fmt: skip
+            rate = radio.expected_rate_bps(
+                ch, ref, sp.node_m[:, i, :], sp.node_power_w[i], sp.jammer_m, sp.jammer_power_w
+            )
             mask[i] = (rate >= ch.min_rate_bps * (1.0 + 2.0 * cfg.rate_margin)) & active_pts
         wmask = mask * self.point_weights_s()[None, :] / np.maximum(sp.remaining_bits, 1.0)[:, None]
         ratio = np.array([sp.jammer_power_w[j] / sp.node_power_w[i] for i in range(nn) for j in range(nj)])
@@ -363,13 +405,21 @@ class ConvexSubproblem:
         hi = np.tile(np.array([[x1], [y1], [u.max_alt_m - zm]]), (1, n + 1))
         sigma = (np.arange(n) < sp.active).astype(float)[None, :]
         return {
-            "ref": ref.T, "nodes": sp.node_m.reshape(p, -1).T, "jams": sp.jammer_m.reshape(p, -1).T,
-            "ratio": ratio, "noise": ch.noise_w / (sp.node_power_w * ch.beta), "mask": mask, "wmask": wmask,
-            "half": half, "lo": lo, "hi": hi,
-            "sigma": sigma, "start": np.concatenate([sp.start.position_m, sp.start.velocity_m_s,
-                                                     sp.start.acceleration_m_s2]),
-            "end": sp.end_m, "q": (sp.remaining_bits > 0.0).astype(float),
-        }  # fmt: skip
+            "ref": ref.T,
+            "nodes": sp.node_m.reshape(p, -1).T,
+            "jams": sp.jammer_m.reshape(p, -1).T,
+            "ratio": ratio,
+            "noise": ch.noise_w / (sp.node_power_w * ch.beta),
+            "mask": mask,
+            "wmask": wmask,
+            "half": half,
+            "lo": lo,
+            "hi": hi,
+            "sigma": sigma,
+            "start": np.concatenate([sp.start.position_m, sp.start.velocity_m_s, sp.start.acceleration_m_s2]),
+            "end": sp.end_m,
+            "q": (sp.remaining_bits > 0.0).astype(float),
+        }
 
     def solve(self, sp: Subproblem, x0: np.ndarray, robust: bool = True) -> SubSolution:
         """One convex solve from the raw guess ``x0`` (see :meth:`guess`).
@@ -388,8 +438,9 @@ class ConvexSubproblem:
             st = fn.stats()
             ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(np.asarray(out[0]))))
             status = f"{solver}: {st.get('unified_return_status', st.get('return_status', 'unknown'))}"
-            log.debug("subproblem %s in %d iterations, %.3f s", status, st.get("iter_count", 0),
-                      time.perf_counter() - t0)  # fmt: skip
+            log.debug(
+                "subproblem %s in %d iterations, %.3f s", status, st.get("iter_count", 0), time.perf_counter() - t0
+            )
             if ok:
                 break
         dt = time.perf_counter() - t0
@@ -398,8 +449,7 @@ class ConvexSubproblem:
         x = np.concatenate([xs.ravel(), us.ravel()])
         nn = self.n_nodes
         slack = xs[-1, 9 + nn : 9 + 2 * nn] if nn else np.zeros(0)
-        return SubSolution(ok, status, int(st.get("iter_count", 0)), dt, x, xs[:, :9], us[:, :3], slack,
-                           float(out[2]))  # fmt: skip
+        return SubSolution(ok, status, int(st.get("iter_count", 0)), dt, x, xs[:, :9], us[:, :3], slack, float(out[2]))
 
     def guess(self, states: np.ndarray, jerks: np.ndarray) -> np.ndarray:
         """A raw variable vector from (n+1, 9) states and (n, 3) jerks."""

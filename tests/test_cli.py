@@ -14,9 +14,23 @@ from conftest import MISSIONS, mission_dict
 from companion import bench
 from companion.mission import Mission
 
-PLAN_FIELDS = {"mission", "planner", "status", "slot_s", "t_s", "position_m", "velocity_m_s", "acceleration_m_s2",
-               "jerk_m_s3", "expected_bits", "initial_path_m", "iterations", "solve_time_s", "mission_time_s",
-               "lower_bound_s"}  # fmt: skip
+PLAN_FIELDS = {
+    "mission",
+    "planner",
+    "status",
+    "slot_s",
+    "t_s",
+    "position_m",
+    "velocity_m_s",
+    "acceleration_m_s2",
+    "jerk_m_s3",
+    "expected_bits",
+    "initial_path_m",
+    "iterations",
+    "solve_time_s",
+    "mission_time_s",
+    "lower_bound_s",
+}
 
 
 def corridor(*args: str) -> subprocess.CompletedProcess:
@@ -25,8 +39,16 @@ def corridor(*args: str) -> subprocess.CompletedProcess:
 
 def test_plan_writes_the_design_json(tmp_path: Path) -> None:
     out = tmp_path / "plan.json"
-    proc = corridor("plan", str(MISSIONS / "reference.toml"), "--planner", "cfc-sca-fast", "--node-power-mw", "200",
-                    "--out", str(out))  # fmt: skip
+    proc = corridor(
+        "plan",
+        str(MISSIONS / "reference.toml"),
+        "--planner",
+        "cfc-sca-fast",
+        "--node-power-mw",
+        "200",
+        "--out",
+        str(out),
+    )
     assert proc.returncode == 0, proc.stderr
     assert "× lower bound" in proc.stdout and "n1:" in proc.stdout
     plan = json.loads(out.read_text())

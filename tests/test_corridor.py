@@ -14,20 +14,32 @@ from companion.obstacles import correct_points
 from companion.scene import PlanRequest
 
 
-def single_jammer_mission(start=(-500.0, 0.0, 20.0), end=(0.0, 600.0, 20.0), data_bits=24e3,
-                          obstacles=()) -> Mission:  # fmt: skip
+def single_jammer_mission(start=(-500.0, 0.0, 20.0), end=(0.0, 600.0, 20.0), data_bits=24e3, obstacles=()) -> Mission:
     return Mission.from_dict(
         {
             "name": "apollonius",
-            "uav": {"start_m": list(start), "end_m": list(end), "max_speed_m_s": 25.0, "max_accel_m_s2": 5.0,
-                    "min_alt_m": 10.0, "max_alt_m": 200.0, "geofence_m": [[-1000.0, -1000.0], [1000.0, 1000.0]]},
-            "radio": {"bandwidth_hz": 10e3, "noise_psd_dbm_hz": -250.0, "carrier_hz": 2e9,
-                      "path_loss_exponent": 2.0, "rician_k_db": 10.0, "min_rate_bps": 2400.0},
+            "uav": {
+                "start_m": list(start),
+                "end_m": list(end),
+                "max_speed_m_s": 25.0,
+                "max_accel_m_s2": 5.0,
+                "min_alt_m": 10.0,
+                "max_alt_m": 200.0,
+                "geofence_m": [[-1000.0, -1000.0], [1000.0, 1000.0]],
+            },
+            "radio": {
+                "bandwidth_hz": 10e3,
+                "noise_psd_dbm_hz": -250.0,
+                "carrier_hz": 2e9,
+                "path_loss_exponent": 2.0,
+                "rician_k_db": 10.0,
+                "min_rate_bps": 2400.0,
+            },
             "nodes": [{"id": "n", "position_m": [0.0, 0.0, 0.0], "power_mw": 100.0, "data_bits": data_bits}],
             "jammers": [{"id": "j", "position_m": [150.0, 0.0, 0.0], "power_mw": 1000.0}],
             "obstacles": [dict(o) for o in obstacles],
         }
-    )  # fmt: skip
+    )
 
 
 def apollonius() -> tuple[np.ndarray, float]:
@@ -99,8 +111,7 @@ def _min_horizontal_clearance(poly: np.ndarray, center: np.ndarray, n: int = 200
 
 @pytest.mark.parametrize("offset", [0.0, 5.0, -30.0])
 def test_obstacle_correction_clears_a_blocking_cylinder(offset: float) -> None:
-    m = single_jammer_mission(obstacles=[{"id": "o", "center_m": [200.0, offset], "radius_m": 40.0,
-                                          "height_m": 100.0}])  # fmt: skip
+    m = single_jammer_mission(obstacles=[{"id": "o", "center_m": [200.0, offset], "radius_m": 40.0, "height_m": 100.0}])
     poly = np.array([[0.0, 0.0, 50.0], [400.0, 0.0, 50.0]])
     fixed = correct_points(poly, m.obstacles, 10.0)
     assert len(fixed) > 2
@@ -110,8 +121,7 @@ def test_obstacle_correction_clears_a_blocking_cylinder(offset: float) -> None:
 
 
 def test_obstacle_correction_leaves_clear_and_overflying_paths_alone() -> None:
-    m = single_jammer_mission(obstacles=[{"id": "o", "center_m": [200.0, 0.0], "radius_m": 40.0,
-                                          "height_m": 100.0}])  # fmt: skip
+    m = single_jammer_mission(obstacles=[{"id": "o", "center_m": [200.0, 0.0], "radius_m": 40.0, "height_m": 100.0}])
     high = np.array([[0.0, 0.0, 150.0], [400.0, 0.0, 150.0]])
     np.testing.assert_array_equal(correct_points(high, m.obstacles, 10.0), high)
     aside = np.array([[0.0, 100.0, 50.0], [400.0, 100.0, 50.0]])
@@ -119,8 +129,7 @@ def test_obstacle_correction_leaves_clear_and_overflying_paths_alone() -> None:
 
 
 def test_waypoint_inside_an_obstacle_is_pushed_out() -> None:
-    m = single_jammer_mission(obstacles=[{"id": "o", "center_m": [200.0, 0.0], "radius_m": 40.0,
-                                          "height_m": 100.0}])  # fmt: skip
+    m = single_jammer_mission(obstacles=[{"id": "o", "center_m": [200.0, 0.0], "radius_m": 40.0, "height_m": 100.0}])
     poly = np.array([[0.0, 0.0, 50.0], [210.0, 5.0, 50.0], [400.0, 0.0, 50.0]])
     fixed = correct_points(poly, m.obstacles, 10.0)
     assert _min_horizontal_clearance(fixed, np.array([200.0, 0.0])) >= 50.0 - 1e-6

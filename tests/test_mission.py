@@ -45,17 +45,20 @@ def _write(tmp_path: Path, text: str) -> Path:
 
 
 BAD = [
-    ("wrong type", ('power_mw = 100.0', 'power_mw = "loud"'), "nodes[0].power_mw"),
+    ("wrong type", ("power_mw = 100.0", 'power_mw = "loud"'), "nodes[0].power_mw"),
     ("missing field", ("data_bits = 200e3\n", ""), "nodes[0].data_bits"),
     ("negative power", ("power_mw = 100.0", "power_mw = -5.0"), "nodes[0].power_mw"),
-    ("unknown motion", ('kind = "constant_velocity", velocity_m_s = [2.0, -1.0, 0.0]', 'kind = "teleport"'),
-     "nodes[0].motion.kind"),
+    (
+        "unknown motion",
+        ('kind = "constant_velocity", velocity_m_s = [2.0, -1.0, 0.0]', 'kind = "teleport"'),
+        "nodes[0].motion.kind",
+    ),
     ("start in obstacle", ("start_m = [0.0, 0.0, 60.0]", "start_m = [250.0, 60.0, 60.0]"), "uav.start_m"),
     ("start outside fence", ("start_m = [0.0, 0.0, 60.0]", "start_m = [-500.0, 0.0, 60.0]"), "uav.start_m"),
     ("end above band", ("end_m = [1000.0, 200.0, 60.0]", "end_m = [1000.0, 200.0, 260.0]"), "uav.end_m"),
     ("not a vector", ("start_m = [0.0, 0.0, 60.0]", "start_m = [0.0, 60.0]"), "uav.start_m"),
     ("unknown field", ("min_rate_bps = 2400.0", "min_rate_bps = 2400.0\nmin_rate_kbps = 2.4"), "radio.min_rate_kbps"),
-]  # fmt: skip
+]
 
 
 @pytest.mark.parametrize(("label", "edit", "field"), BAD, ids=[b[0] for b in BAD])

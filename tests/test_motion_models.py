@@ -40,9 +40,11 @@ def test_known_answers() -> None:
     np.testing.assert_allclose(cv.position_m(np.array([10.0]))[0], [20.0, -10.0, 0.0])
     wp = motion.Waypoints((0.0, 0.0, 0.0), ((30.0, 0.0, 0.0), (30.0, 40.0, 0.0)), 3.0, True)
     # legs 30, 40, 50 m (closing the loop) at 3 m/s: 40 s round
-    np.testing.assert_allclose(wp.position_m(np.array([10.0, 20.0, 40.0, 45.0])),
-                               [[30.0, 0.0, 0.0], [30.0, 30.0, 0.0], [0.0, 0.0, 0.0], [15.0, 0.0, 0.0]],
-                               atol=1e-9)  # fmt: skip
+    np.testing.assert_allclose(
+        wp.position_m(np.array([10.0, 20.0, 40.0, 45.0])),
+        [[30.0, 0.0, 0.0], [30.0, 30.0, 0.0], [0.0, 0.0, 0.0], [15.0, 0.0, 0.0]],
+        atol=1e-9,
+    )
     once = motion.Waypoints((0.0, 0.0, 0.0), ((30.0, 0.0, 0.0),), 3.0, False)
     np.testing.assert_allclose(once.position_m(np.array([100.0]))[0], [30.0, 0.0, 0.0])
 

@@ -1,0 +1,205 @@
+"""A lightweight multirotor: pure physics and a PX4-like position controller.
+
+Physics (``step``): a point mass driven by a thrust vector whose direction and
+magnitude follow the command with a first-order attitude response, bounded by a
+tilt limit and a thrust-to-weight ratio; gravity, linear drag, ground contact,
+and a battery that drains with thrust power. Everything in ENU, SI units.
+
+Controller (``control``): PX4's cascade — position error → velocity setpoint
+(plus feed-forward), velocity error → acceleration setpoint (plus feed-forward
+and an integrator with anti-windup) → thrust vector; the velocity setpoint is
+held to the speed limit and to what the acceleration limit can stop in, and the
+acceleration setpoint to the acceleration limit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from companion.frames import yaw_enu_to_ned
+
+GRAVITY_M_S2 = 9.80665
+UP = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    max_tilt_rad: float = math.radians(45.0)
+    thrust_to_weight: float = 2.2
+    drag_per_s: float = 0.05
+    attitude_tau_s: float = 0.05
+    hover_power_w: float = 180.0
+    battery_wh: float = 100.0
+    battery_cells: int = 4
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """Position (m), velocity (m/s), specific thrust (m/s², thrust/mass), all (3,) ENU."""
+
+    position_m: np.ndarray
+    velocity_m_s: np.ndarray
+    thrust_m_s2: np.ndarray
+    yaw_rad: float = 0.0  # ENU, from east, counter-clockwise
+    on_ground: bool = True
+    ground_z_m: float = 0.0
+    energy_used_j: float = 0.0
+
+    @classmethod
+    def landed(cls, position_m: np.ndarray | tuple[float, ...], ground_z_m: float = 0.0) -> VehicleState:
+        p = np.asarray(position_m, dtype=float).copy()
+        p[2] = ground_z_m
+        return cls(p, np.zeros(3), np.zeros(3), 0.0, True, ground_z_m, 0.0)
+
+    @property
+    def acceleration_m_s2(self) -> np.ndarray:
+        """Acceleration implied by thrust, gravity and drag (zero on the ground)."""
+        if self.on_ground:
+            return np.zeros(3)
+        return self.thrust_m_s2 - GRAVITY_M_S2 * UP
+
+    def attitude_ned_rad(self) -> tuple[float, float, float]:
+        """(roll, pitch, yaw) of the body (FRD) in NED, from the thrust direction."""
+        yaw_ned = yaw_enu_to_ned(self.yaw_rad)
+        f = self.thrust_m_s2
+        norm = float(np.linalg.norm(f))
+        if norm < 1e-6:
+            return 0.0, 0.0, yaw_ned
+        up_ned = np.array([f[1], f[0], -f[2]]) / norm  # thrust points along −z_body
+        zb = -up_ned
+        c, s = math.cos(-yaw_ned), math.sin(-yaw_ned)
+        bx, by, bz = c * zb[0] - s * zb[1], s * zb[0] + c * zb[1], zb[2]
+        roll = math.asin(max(-1.0, min(1.0, -by)))
+        pitch = math.atan2(bx, bz)
+        return roll, pitch, yaw_ned
+
+
+@dataclass(frozen=True)
+class ThrustCommand:
+    thrust_m_s2: np.ndarray  # desired specific thrust (3,) ENU
+    yaw_rad: float = 0.0
+
+
+def limit_thrust(thrust_m_s2: np.ndarray, params: VehicleParams) -> np.ndarray:
+    """The thrust vector within the tilt and thrust limits (keeps the vertical part)."""
+    f = np.asarray(thrust_m_s2, dtype=float).copy()
+    f_max = params.thrust_to_weight * GRAVITY_M_S2
+    f[2] = min(max(f[2], 0.0), f_max)
+    horiz = float(np.hypot(f[0], f[1]))
+    h_max = min(f[2] * math.tan(params.max_tilt_rad), math.sqrt(max(f_max**2 - f[2] ** 2, 0.0)))
+    if horiz > h_max:
+        f[:2] *= h_max / horiz
+    return f
+
+
+def power_w(state: VehicleState, params: VehicleParams) -> float:
+    """Electrical power drawn, W (hover power scaled by (thrust / weight)^1.5)."""
+    ratio = float(np.linalg.norm(state.thrust_m_s2)) / GRAVITY_M_S2
+    return params.hover_power_w * ratio**1.5 + 5.0
+
+
+def step(state: VehicleState, command: ThrustCommand, params: VehicleParams, dt_s: float) -> VehicleState:
+    """Advance the vehicle by dt (pure)."""
+    f_des = limit_thrust(command.thrust_m_s2, params)
+    blend = 1.0 - math.exp(-dt_s / params.attitude_tau_s)
+    f = state.thrust_m_s2 + (f_des - state.thrust_m_s2) * blend
+    accel = f - GRAVITY_M_S2 * UP - params.drag_per_s * state.velocity_m_s
+    v = state.velocity_m_s + accel * dt_s
+    p = state.position_m + v * dt_s
+    on_ground = False
+    if p[2] <= state.ground_z_m:
+        p = p.copy()
+        p[2] = state.ground_z_m
+        if v[2] <= 0.0:
+            v = np.zeros(3)
+            on_ground = f[2] <= GRAVITY_M_S2
+    energy = state.energy_used_j + power_w(state, params) * dt_s
+    return VehicleState(p, v, f, command.yaw_rad, on_ground, state.ground_z_m, energy)
+
+
+# ------------------------------------------------------------------ controller
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """What the autopilot tracks, ENU. ``None`` fields are not controlled."""
+
+    position_m: np.ndarray | None = None
+    velocity_m_s: np.ndarray | None = None
+    acceleration_m_s2: np.ndarray | None = None
+    yaw_rad: float | None = None
+
+
+@dataclass(frozen=True)
+class Limits:
+    max_speed_m_s: float = 25.0
+    max_accel_m_s2: float = 5.0
+    max_climb_m_s: float | None = None  # e.g. take-off and landing speeds
+    max_descent_m_s: float | None = None
+
+
+@dataclass(frozen=True)
+class ControllerState:
+    integral_m_s2: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+@dataclass(frozen=True)
+class Gains:
+    position_per_s: float = 1.2
+    velocity_per_s: float = 2.5
+    velocity_integral_per_s2: float = 0.4
+    stop_accel_fraction: float = 0.9
+
+
+def control(
+    state: VehicleState,
+    sp: Setpoint,
+    limits: Limits,
+    ctrl: ControllerState,
+    params: VehicleParams,
+    dt_s: float,
+    gains: Gains = Gains(),
+) -> tuple[ThrustCommand, ControllerState]:
+    """One step of the cascaded position/velocity controller (pure)."""
+    v_sp = np.zeros(3) if sp.velocity_m_s is None else np.asarray(sp.velocity_m_s, dtype=float).copy()
+    if sp.position_m is not None:
+        err = np.asarray(sp.position_m, dtype=float) - state.position_m
+        dist = float(np.linalg.norm(err))
+        if dist > 1e-9:
+            stop = math.sqrt(2.0 * gains.stop_accel_fraction * limits.max_accel_m_s2 * dist)
+            v_sp = v_sp + err / dist * min(gains.position_per_s * dist, stop)
+    speed = float(np.linalg.norm(v_sp))
+    if speed > limits.max_speed_m_s:
+        v_sp *= limits.max_speed_m_s / speed
+    if limits.max_climb_m_s is not None:
+        v_sp[2] = min(v_sp[2], limits.max_climb_m_s)
+    if limits.max_descent_m_s is not None:
+        v_sp[2] = max(v_sp[2], -limits.max_descent_m_s)
+    a_ff = np.zeros(3) if sp.acceleration_m_s2 is None else np.asarray(sp.acceleration_m_s2, dtype=float)
+    v_err = v_sp - state.velocity_m_s
+    a_sp = a_ff + gains.velocity_per_s * v_err + ctrl.integral_m_s2
+    norm = float(np.linalg.norm(a_sp))
+    saturated = norm > limits.max_accel_m_s2
+    if saturated:
+        a_sp *= limits.max_accel_m_s2 / norm
+    v_now = float(np.linalg.norm(state.velocity_m_s))
+    if v_now > 1e-6:  # speed governor: never accelerate along the velocity past the speed limit
+        along = state.velocity_m_s / v_now
+        a_along = float(a_sp @ along)
+        cap = gains.velocity_per_s * (limits.max_speed_m_s - v_now)
+        if a_along > cap:
+            a_sp = a_sp - (a_along - cap) * along
+    integral = ctrl.integral_m_s2
+    if not saturated and not state.on_ground:  # anti-windup: integrate only when not saturated
+        integral = np.clip(integral + gains.velocity_integral_per_s2 * v_err * dt_s, -2.0, 2.0)
+    thrust = a_sp + GRAVITY_M_S2 * UP + params.drag_per_s * state.velocity_m_s
+    yaw = state.yaw_rad if sp.yaw_rad is None else float(sp.yaw_rad)
+    return ThrustCommand(thrust, yaw), replace(ctrl, integral_m_s2=integral)
+
+
+def idle() -> ThrustCommand:
+    """Motors at rest (disarmed)."""
+    return ThrustCommand(np.zeros(3))
