@@ -93,9 +93,31 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from sim.app import Simulator  # the simulator is imported only by this subcommand
 
     mission = _mission(args.mission, args.node_power_mw)
-    sim = Simulator(mission, args.mavlink or None, args.zenoh, truth_out=args.truth_out)
+    sim = Simulator(mission, args.mavlink or None, args.zenoh, truth_out=args.truth_out, rerun_out=args.rerun_out,
+                    recording_id=args.recording_id, epoch_s=args.epoch_s)  # fmt: skip
     sim.run(_stop_on_signals())
     return EXIT_OK
+
+
+def cmd_companion(args: argparse.Namespace) -> int:
+    from companion import app
+    from companion.loop import ExitReason
+
+    mission = _mission(args.mission, args.node_power_mw)
+    print(f"corridor companion: {mission.name}, autopilot on {args.mavlink}, writing {args.out}", flush=True)
+    reason, summary = app.run(mission, args.mavlink, args.zenoh, Path(args.out), args.planner, _stop_on_signals(),
+                              args.recording_id, args.epoch_s, args.time_limit_s, args.link_wait_s)  # fmt: skip
+    print(f"corridor companion: exit: {reason.value}"
+          + (f", mission time {summary['mission_time_s']:.1f} s" if summary.get("mission_time_s") else ""),
+          flush=True)  # fmt: skip
+    return EXIT_OK if reason is ExitReason.COMPLETED else EXIT_FAILED
+
+
+def cmd_sitl(args: argparse.Namespace) -> int:
+    from companion import sitl
+
+    _mission(args.mission, args.node_power_mw)  # validate before starting anything
+    return sitl.run(args.mission, Path(args.out), args.planner, args.node_power_mw, args.time_limit_s)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -131,7 +153,31 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--zenoh", default=None, help="Zenoh JSON5 config file (default: peer on loopback)")
     s.add_argument("--node-power-mw", type=float, default=None)
     s.add_argument("--truth-out", default=None, help="write ground truth (JSON lines, 50 Hz) here on exit")
+    s.add_argument("--rerun-out", default=None, help="record ground truth to this .rrd")
+    s.add_argument("--recording-id", default=None, help="Rerun recording id shared with the companion")
+    s.add_argument("--epoch-s", type=float, default=None, help="UNIX time of the 'sim' timeline's zero")
     s.set_defaults(func=cmd_sim)
+
+    c = sub.add_parser("companion", help="the flight process: ingest, replanning loop, setpoints, recording")
+    c.add_argument("mission")
+    c.add_argument("--mavlink", default="udpin:0.0.0.0:14540", help="pymavlink URL of the autopilot")
+    c.add_argument("--zenoh", default=None, help="Zenoh JSON5 config (default: hub listening on tcp/127.0.0.1:7447)")
+    c.add_argument("--out", default="runs/companion", help="directory for companion.rrd and companion.json")
+    c.add_argument("--planner", default="cfc-sca-fast", choices=PLANNERS)
+    c.add_argument("--node-power-mw", type=float, default=None)
+    c.add_argument("--recording-id", default=None)
+    c.add_argument("--epoch-s", type=float, default=None)
+    c.add_argument("--time-limit-s", type=float, default=600.0, help="mission time limit once flying")
+    c.add_argument("--link-wait-s", type=float, default=30.0, help="how long to wait for the autopilot")
+    c.set_defaults(func=cmd_companion)
+
+    t = sub.add_parser("sitl", help="simulator + companion as separate processes over real Zenoh and MAVLink")
+    t.add_argument("mission")
+    t.add_argument("--out", default="runs/sitl", help="directory for summary.json and the recordings")
+    t.add_argument("--planner", default="cfc-sca-fast", choices=PLANNERS)
+    t.add_argument("--node-power-mw", type=float, default=None)
+    t.add_argument("--time-limit-s", type=float, default=300.0)
+    t.set_defaults(func=cmd_sitl)
     return parser
 
 

@@ -211,3 +211,25 @@ def initial_path(req: PlanRequest) -> InitialPath:
     """Algorithm 1, without obstacle correction (see :mod:`companion.obstacles`)."""
     legs, order = build_legs(req)
     return InitialPath(tuple(legs), densify(legs, req), req.mission.planner.slot_s, order)
+
+
+def boundary_at_altitude(req: PlanRequest, node: int, altitude_m: float, t_s: float, angles: int = 72,
+                         max_radius_m: float = 1500.0, samples: int = 300) -> np.ndarray:  # fmt: skip
+    """The corridor's first boundary around the node's predicted position at an altitude.
+
+    Along ``angles`` rays from above the node, the first radius where the rate
+    drops below the threshold (resolution max_radius / samples). Returns
+    (angles, 3) m ENU; empty (0, 3) when the point above the node is outside.
+    """
+    center = req.node_positions_m(np.array([t_s]))[0, node].copy()
+    center[2] = altitude_m
+    theta = np.linspace(0.0, 2.0 * np.pi, angles, endpoint=False)
+    radii = np.linspace(0.0, max_radius_m, samples)
+    dirs = np.stack([np.cos(theta), np.sin(theta), np.zeros(angles)], axis=1)
+    pts = center + radii[None, :, None] * dirs[:, None, :]
+    inside = in_corridor(req, node, pts.reshape(-1, 3), t_s).reshape(angles, samples)
+    if not inside[:, 0].all():
+        return np.zeros((0, 3))
+    first_out = np.where(~inside, np.arange(samples)[None, :], samples - 1).min(axis=1)
+    r = radii[np.maximum(first_out - 1, 0)]
+    return center + r[:, None] * dirs

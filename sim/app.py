@@ -35,6 +35,9 @@ class Simulator:
         rate_hz: float = 250.0,
         truth_out: str | Path | None = None,
         zenoh_endpoint: str = bus.HUB_ENDPOINT,
+        rerun_out: str | Path | None = None,
+        recording_id: str | None = None,
+        epoch_s: float | None = None,
     ) -> None:
         if rate_hz < 200.0:
             raise ValueError("the physics runs at 200 Hz or more")
@@ -52,6 +55,9 @@ class Simulator:
         self.radio = RadioEmulator(mission, self.world, radio_rng)
         self.truth: list[dict[str, Any]] = []
         self.ready = threading.Event()
+        self.rerun_out = Path(rerun_out) if rerun_out else None
+        self.recording_id = recording_id
+        self.epoch_s = epoch_s
 
     def run(self, stop: threading.Event) -> None:
         """Run until ``stop`` is set; closes every connection on the way out."""
@@ -72,8 +78,16 @@ class Simulator:
         fleet = self.mission.name
         slot_s = self.mission.planner.slot_s
         report_s = 1.0 / self.mission.sensing.report_rate_hz
+        recorder = None
+        if self.rerun_out is not None:
+            from companion.recording import Recorder
+
+            recorder = Recorder(self.rerun_out, self.recording_id or "sim")
+            recorder.open()
+            recorder.mission(self.mission)
+        epoch = self.epoch_s if self.epoch_s is not None else time.time()
         t0 = time.monotonic()
-        sim_t, next_slot, next_report, next_truth = 0.0, slot_s, 0.0, 0.0
+        sim_t, next_slot, next_report, next_truth, next_log = 0.0, slot_s, 0.0, 0.0, 0.0
         log.info("simulator up: MAVLink %s, Zenoh %s", ", ".join(self.urls), self.zenoh_config or self.zenoh_endpoint)
         self.ready.set()
         try:
@@ -95,6 +109,9 @@ class Simulator:
                     if self.truth_out is not None and sim_t + 1e-9 >= next_truth:
                         next_truth += 0.02
                         self._record_truth(sim_t)
+                    if recorder is not None and sim_t + 1e-9 >= next_log:
+                        next_log += 0.1
+                        self._log_truth(recorder, sim_t, epoch)
                 server.flush_events(sim_t)
                 server.stream(sim_t)
                 sleep = self.dt_s - (time.monotonic() - t0 - sim_t)
@@ -104,6 +121,8 @@ class Simulator:
             for link in links:
                 link.close()
             session.close()
+            if recorder is not None:
+                recorder.close()
             if self.truth_out is not None:
                 self._write_truth()
             log.info(
@@ -129,6 +148,18 @@ class Simulator:
                 "energy_j": st.energy_used_j,
             }
         )
+
+    def _log_truth(self, recorder: Any, t_s: float, epoch_s: float) -> None:
+        wall = time.time()
+        recorder.time(wall - epoch_s, wall)
+        st = self.autopilot.state
+        recorder.points("world/truth/uav", st.position_m, (0, 90, 200), radius=1.5)
+        for node, p in zip(self.mission.nodes, self.world.node_positions_m(t_s), strict=True):
+            recorder.points(f"world/truth/node/{node.id}", p, (148, 0, 211), radius=5.0, labels=[node.id])
+        for jam, p in zip(self.mission.jammers, self.world.jammer_positions_m(t_s), strict=True):
+            recorder.points(f"world/truth/jammer/{jam.id}", p, (178, 34, 34), radius=5.0, labels=[jam.id])
+        for node, bits in zip(self.mission.nodes, self.radio.received_bits, strict=True):
+            recorder.scalar(f"truth_bits_received/{node.id}", float(bits))
 
     def _write_truth(self) -> None:
         assert self.truth_out is not None

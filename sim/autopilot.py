@@ -86,6 +86,8 @@ DEFAULT_PARAMS = {
     "COM_DISARM_PRFLT": 10.0,
     "MPC_TKO_SPEED": 3.0,
     "MPC_LAND_SPEED": 1.0,
+    "MPC_LAND_ALT2": 10.0,
+    "MPC_Z_V_AUTO_DN": 3.0,
     "MPC_XY_VEL_MAX": 27.5,
     "MPC_ACC_HOR_MAX": 7.0,
     "BAT_CRIT_THR": 0.07,
@@ -272,9 +274,9 @@ class Autopilot:
         elif self.mode is Mode.LAND:
             target = np.array([self.hold_m[0], self.hold_m[1], self.state.ground_z_m - 1.0])
             sp = Setpoint(position_m=target)
-            lim = Limits(
-                lim.max_speed_m_s, lim.max_accel_m_s2, self.params["MPC_TKO_SPEED"], self.params["MPC_LAND_SPEED"]
-            )
+            height = self.state.position_m[2] - self.state.ground_z_m
+            descent = self.params["MPC_Z_V_AUTO_DN" if height > self.params["MPC_LAND_ALT2"] else "MPC_LAND_SPEED"]
+            lim = Limits(lim.max_speed_m_s, lim.max_accel_m_s2, self.params["MPC_TKO_SPEED"], descent)
         else:
             sp = Setpoint(position_m=self.hold_m)
         if not self.in_air and self.mode in (Mode.HOLD,) and self.hold_m[2] <= self.state.ground_z_m + 0.1:

@@ -1,0 +1,162 @@
+"""The companion process: wires MAVLink, Zenoh and Rerun around the flight loop."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion import bus
+from companion.corridor import boundary_at_altitude
+from companion.ingest import Ingest, ZenohInbox
+from companion.link import VehicleLink
+from companion.loop import ExitReason, FlightLoop, LoopConfig
+from companion.mission import Mission
+from companion.planners import make_planner
+from companion.recording import Recorder
+
+log = logging.getLogger(__name__)
+
+UAV_ID = "uav1"
+
+
+class Sink:
+    """Turns loop notifications into Rerun rows and Zenoh status/plan messages."""
+
+    def __init__(self, mission: Mission, recorder: Recorder, ingest: Ingest, publish: Any, epoch_s: float) -> None:
+        self.mission, self.rec, self.ingest, self.publish = mission, recorder, ingest, publish
+        self.epoch_s = epoch_s
+        self._next_series = 0.0
+        self._energy = 0.0
+        self._last_vel: tuple[float, np.ndarray] | None = None
+        self._speed = 0.0
+        self._altitude = math.nan
+
+    def _time(self, now: float) -> None:
+        self.rec.time(now - self.epoch_s, now)
+
+    def on_position(self, position_m: np.ndarray, velocity_m_s: np.ndarray, now: float) -> None:
+        self._time(now)
+        self.rec.uav_pose(position_m)
+        if self._last_vel is not None:
+            dt = now - self._last_vel[0]
+            if 0.0 < dt < 1.0:
+                self._energy += float(np.linalg.norm(velocity_m_s - self._last_vel[1]))  # ∫|a|dt ≈ Σ|Δv|
+        self._last_vel = (now, velocity_m_s.copy())
+        self._speed = float(np.linalg.norm(velocity_m_s))
+        self._altitude = float(position_m[2])
+
+    def __call__(self, what: str, **v: Any) -> None:
+        now = time.time()
+        self._time(now)
+        if what == "event":
+            level = v.get("level", "INFO")
+            self.rec.event(v["text"], level)
+            log.log(logging.WARNING if level == "WARN" else logging.INFO, "%s", v["text"])
+        elif what == "series":
+            self.rec.scalar(v["name"], v["value"])
+        elif what == "plan":
+            self._plan(v["plan"], v["request"])
+        elif what == "status":
+            self._status(v["loop"], v["now"])
+        elif what == "tick" and now >= self._next_series:
+            self._next_series = now + 0.2
+            self._series(v["loop"])
+
+    def _series(self, loop: FlightLoop) -> None:
+        self.rec.scalar("speed_m_s", self._speed)
+        self.rec.scalar("altitude_m", self._altitude)
+        self.rec.scalar("energy", self._energy)
+        for node, remaining in zip(self.mission.nodes, self.ingest.remaining_bits(), strict=True):
+            self.rec.scalar(f"remaining_bits/{node.id}", remaining)
+            self.rec.scalar(f"rate_bps/{node.id}", self.ingest.rate_bps[node.id])
+        for key, track in self.ingest.tracks.items():
+            self.rec.points(f"world/reports/{key}", track.position_m, (255, 165, 0) if key.startswith("node")
+                            else (220, 20, 60), radius=4.0)  # fmt: skip
+        rejected = self.ingest.counters.rejected_total
+        self.rec.scalar("rejected_reports", rejected)
+
+    def _plan(self, plan: Any, req: Any) -> None:
+        traj = plan.trajectory
+        self.rec.line("world/plan", traj.position_m, (255, 215, 0))
+        self.rec.line("world/initial_path", plan.initial_path_m, (160, 160, 160))
+        t = req.t0_s + traj.t_s[:: max(1, traj.slots // 50)]
+        nodes, jams = req.node_positions_m(t), req.jammer_positions_m(t)
+        for i, node in enumerate(self.mission.nodes):
+            self.rec.line(f"world/predictions/node/{node.id}", nodes[:, i, :], (255, 140, 0))
+        for j, jam in enumerate(self.mission.jammers):
+            self.rec.line(f"world/predictions/jammer/{jam.id}", jams[:, j, :], (200, 0, 0))
+        altitude = float(traj.position_m[0, 2])
+        for i, node in enumerate(self.mission.nodes):
+            if req.remaining_bits[i] > 0:
+                self.rec.corridor(node.id, boundary_at_altitude(req, i, altitude, req.t0_s))
+        self.publish(bus.uav_key(self.mission.name, UAV_ID, "plan"), plan.to_json(self.mission))
+
+    def _status(self, loop: FlightLoop, now: float) -> None:
+        t = loop.link.telemetry
+        status = {
+            "stamp_s": now,
+            "phase": loop.phase.value,
+            "mode": f"{t.px4_main}.{t.px4_sub}",
+            "armed": t.armed,
+            "mission_time_s": loop.mission_time(now),
+            "remaining_bits": {
+                n.id: float(b) for n, b in zip(self.mission.nodes, self.ingest.remaining_bits(), strict=True)
+            },
+            "position_m": t.position_m.tolist() if t.position_m is not None else None,
+            "replans": loop.stats.replans,
+            "rejected_reports": self.ingest.counters.rejected_total,
+        }
+        self.publish(bus.uav_key(self.mission.name, UAV_ID, "status"), status)
+
+
+def run(mission: Mission, mavlink_url: str, zenoh_config: str | None, out_dir: Path, planner_name: str,
+        stop: threading.Event, recording_id: str | None = None, epoch_s: float | None = None,
+        time_limit_s: float = 600.0, link_wait_s: float = 30.0) -> tuple[ExitReason, dict]:  # fmt: skip
+    """Fly the mission; returns the exit reason and the loop's summary (also written to out_dir)."""
+    import zenoh
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    epoch = epoch_s if epoch_s is not None else time.time()
+    recorder = Recorder(out_dir / "companion.rrd", recording_id or str(uuid.uuid4()))
+    link = VehicleLink(mavlink_url, mission)
+    session = None
+    inbox = ZenohInbox(mission.name)
+    recorder.open()
+    try:
+        recorder.mission(mission)
+        link.open()
+        session = zenoh.open(bus.config(bus.Role.HUB, zenoh_config))
+        inbox.subscribe(session)
+        publishers: dict[str, Any] = {}
+
+        def publish(key: str, payload: dict) -> None:
+            if key not in publishers:
+                publishers[key] = session.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_JSON)
+            try:
+                publishers[key].put(bus.encode(payload))
+            except ValueError:  # NaN in a payload: not sent
+                log.debug("payload for %s not encodable", key)
+
+        ingest = Ingest(mission)
+        sink = Sink(mission, recorder, ingest, publish, epoch)
+        link.on_position = sink.on_position
+        loop = FlightLoop(mission, make_planner(planner_name, mission), link, ingest, inbox.drain, sink,
+                          LoopConfig(time_limit_s=time_limit_s, link_wait_s=link_wait_s))  # fmt: skip
+        reason = loop.run(stop)
+        summary = {"mission": mission.name, "planner": planner_name, **loop.summary()}
+        (out_dir / "companion.json").write_text(json.dumps(summary, indent=1) + "\n")
+        return reason, summary
+    finally:
+        inbox.close()
+        if session is not None:
+            session.close()
+        link.close()
+        recorder.close()

@@ -1,0 +1,119 @@
+"""Rerun recording of a flight (rerun-sdk 0.41).
+
+One recording id per flight, shared by the companion and the simulator; each
+process saves its own ``.rrd`` and the viewer merges files of one recording id
+(``rerun DIR/*.rrd``). Timelines: ``sim`` (mission time, a duration) and
+``wall`` (UNIX timestamp). Entities:
+
+- ``world/mission``: start, end, geofence; ``world/obstacles/<id>`` cylinders
+- ``world/truth/...``: ground truth (logged by the simulator)
+- ``world/reports/<kind>/<id>``, ``world/predictions/<kind>/<id>``
+- ``world/uav/pose``: every telemetry sample; ``world/uav/path``: the path flown
+- ``world/plan``, ``world/initial_path``, ``world/corridor/<node>``
+- ``series/<name>``: rate and remaining data per node, speed, altitude, energy,
+  replan latency
+- ``events``: mode changes, replans, rejected reports, failsafes
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.mission import Mission
+
+
+def blueprint() -> Any:
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(name="world", origin="/world"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(name="series", origin="/series"),
+                rrb.TextLogView(name="events", origin="/events"),
+                row_shares=[2, 1],
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+class Recorder:
+    """A RecordingStream object (never the global stream), saving to ``path``."""
+
+    def __init__(self, path: str | Path, recording_id: str, application_id: str = "corridor") -> None:
+        self.path = Path(path)
+        self.recording_id = recording_id
+        self.application_id = application_id
+        self.rec: Any = None
+        self._path_flown: list[np.ndarray] = []
+
+    def open(self) -> None:
+        import rerun as rr
+
+        self.rr = rr
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.rec = rr.RecordingStream(self.application_id, recording_id=self.recording_id)
+        self.rec.save(str(self.path), default_blueprint=blueprint())
+
+    def close(self) -> None:
+        if self.rec is not None:
+            self.rec.flush()
+            self.rec.disconnect()
+            self.rec = None
+
+    def time(self, mission_s: float, wall_s: float) -> None:
+        self.rec.set_time("sim", duration=max(mission_s, 0.0))
+        self.rec.set_time("wall", timestamp=wall_s)
+
+    # ------------------------------------------------------------- geometry
+    def mission(self, mission: Mission) -> None:
+        rr = self.rr
+        u = mission.uav
+        self.rec.log("world/mission/start_end", rr.Points3D([u.start_m, u.end_m], radii=4.0,
+                                                            labels=["start", "end"], colors=[[255, 0, 0]]),
+                     static=True)  # fmt: skip
+        (x0, y0), (x1, y1) = u.geofence_m
+        fence = [[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0], [x0, y0, 0]]
+        self.rec.log("world/mission/geofence", rr.LineStrips3D([fence], colors=[[200, 200, 200]]), static=True)
+        for ob in mission.obstacles:
+            self.rec.log(
+                f"world/obstacles/{ob.id}",
+                rr.Cylinders3D(lengths=[ob.height_m], radii=[ob.radius_m],
+                               centers=[[ob.center_m[0], ob.center_m[1], ob.height_m / 2]],
+                               colors=[[120, 120, 140, 160]], fill_mode="solid"),
+                static=True,
+            )  # fmt: skip
+
+    def points(self, entity: str, positions_m: np.ndarray, color: tuple[int, int, int], radius: float = 3.0,
+               labels: list[str] | None = None) -> None:  # fmt: skip
+        self.rec.log(entity, self.rr.Points3D(np.atleast_2d(positions_m), radii=radius, colors=[color], labels=labels))
+
+    def line(self, entity: str, points_m: np.ndarray, color: tuple[int, int, int], static: bool = False) -> None:
+        if len(points_m) >= 2:
+            self.rec.log(entity, self.rr.LineStrips3D([np.asarray(points_m)], colors=[color]), static=static)
+
+    # ------------------------------------------------------------------- UAV
+    def uav_pose(self, position_m: np.ndarray) -> None:
+        self.rec.log("world/uav/pose", self.rr.Points3D([position_m], radii=2.0, colors=[[30, 144, 255]]))
+        if not self._path_flown or np.linalg.norm(position_m - self._path_flown[-1]) > 2.0:
+            self._path_flown.append(np.asarray(position_m, dtype=float).copy())
+            if len(self._path_flown) % 25 == 0:
+                self.line("world/uav/path", np.array(self._path_flown), (30, 144, 255))
+
+    def scalar(self, name: str, value: float) -> None:
+        if math.isfinite(value):
+            self.rec.log(f"series/{name}", self.rr.Scalars(float(value)))
+
+    def event(self, text: str, level: str = "INFO") -> None:
+        self.rec.log("events", self.rr.TextLog(text, level=level))
+
+    def corridor(self, node_id: str, boundary_m: np.ndarray) -> None:
+        if len(boundary_m) >= 3:
+            loop = np.vstack([boundary_m, boundary_m[:1]])
+            self.rec.log(f"world/corridor/{node_id}", self.rr.LineStrips3D([loop], colors=[[60, 200, 90]]))

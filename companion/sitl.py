@@ -1,0 +1,208 @@
+"""``corridor sitl``: the simulator and the companion as separate processes.
+
+Real MAVLink over UDP and real Zenoh on loopback, on free ports. Shows progress
+from the companion's status on Zenoh while flying, then writes
+``DIR/summary.json`` (DESIGN.md's fields, from the simulator's ground truth where
+it has it) beside the recordings (``DIR/sim.rrd``, ``DIR/companion.rrd``, one
+recording id). Exit 0 only when the mission completed.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion import bus
+from companion.mission import Mission
+from companion.obstacles import clearance_m
+from companion.plan import lower_bound_s
+
+log = logging.getLogger(__name__)
+
+
+def free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _zenoh_files(out: Path, port: int) -> tuple[Path, Path]:
+    endpoint = f"tcp/127.0.0.1:{port}"
+    common = {"mode": "peer", "scouting": {"multicast": {"enabled": False}}}
+    hub = out / "zenoh-hub.json5"
+    peer = out / "zenoh-peer.json5"
+    hub.write_text(json.dumps({**common, "listen": {"endpoints": [endpoint]}}, indent=1))
+    peer.write_text(json.dumps({**common, "listen": {"endpoints": []}, "connect": {"endpoints": [endpoint]}}, indent=1))
+    return hub, peer
+
+
+def summarize(mission: Mission, truth: list[dict], companion: dict) -> dict[str, Any]:
+    """summary.json from the simulator's ground truth and the companion's own record."""
+    start = companion.get("mission_start_wall_s")
+    end = companion.get("completed_wall_s")
+    wall = np.array([r["wall_s"] for r in truth]) if truth else np.zeros(0)
+    window = np.ones(len(truth), dtype=bool)
+    if start is not None:
+        window &= wall >= start
+    if end is not None:
+        window &= wall <= end
+    rows = [r for r, w in zip(truth, window, strict=True) if w]
+    out: dict[str, Any] = {
+        "mission": mission.name,
+        "planner": companion.get("planner"),
+        "completed": False,
+        "exit": companion.get("exit"),
+        "mission_time_s": companion.get("mission_time_s"),
+        "lower_bound_s": lower_bound_s(mission),
+        "bits_required": {n.id: n.data_bits for n in mission.nodes},
+        "bits_collected": {n.id: 0.0 for n in mission.nodes},
+    }
+    if truth:
+        last = truth[-1]["bits"]
+        out["bits_collected"] = {n.id: float(b) for n, b in zip(mission.nodes, last, strict=True)}
+        pos = np.array([r["position_m"] for r in truth])
+        out["min_obstacle_clearance_m"] = (
+            float(clearance_m(pos, mission.obstacles, mission.planner.safe_distance_m).min())
+            if mission.obstacles else None
+        )  # fmt: skip
+    if len(rows) > 2:
+        t = np.array([r["t_s"] for r in rows])
+        p = np.array([r["position_m"] for r in rows])
+        v = np.array([r["velocity_m_s"] for r in rows])
+        a = np.diff(v, axis=0) / np.diff(t)[:, None]
+        out["max_speed_m_s"] = float(np.linalg.norm(v, axis=1).max())
+        out["max_accel_m_s2"] = float(np.linalg.norm(a, axis=1).max())
+        out["altitude_range_m"] = [float(p[:, 2].min()), float(p[:, 2].max())]
+        out["energy"] = float(np.sum(np.linalg.norm(a, axis=1) * np.diff(t)))
+        (x0, y0), (x1, y1) = mission.uav.geofence_m
+        out["geofence_ok"] = bool(np.all((p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1)))
+        out["end_error_m"] = float(np.linalg.norm(p[-1] - np.asarray(mission.uav.end_m)))
+    for key in ("replans", "replan_ms", "setpoint_rate_hz", "setpoint_max_gap_ms", "setpoint_jitter_p99_ms",
+                "report_to_plan_ms_p95", "rejected_reports", "rejected_by_kind", "telemetry_samples"):  # fmt: skip
+        out[key] = companion.get(key)
+    delivered = all(out["bits_collected"][n.id] >= n.data_bits - 1e-6 for n in mission.nodes)
+    out["completed"] = bool(companion.get("completed")) and delivered
+    return out
+
+
+class _Progress:
+    """Prints the companion's status (from Zenoh) about once a second."""
+
+    def __init__(self, mission: Mission, hub_port: int) -> None:
+        self.mission, self.hub_port = mission, hub_port
+        self.last: dict | None = None
+        self._lock = threading.Lock()
+        self._session: Any = None
+
+    def start(self) -> None:
+        import zenoh
+
+        self._session = zenoh.open(bus.config(bus.Role.PEER, endpoint=f"tcp/127.0.0.1:{self.hub_port}"))
+        self._sub = self._session.declare_subscriber(bus.uav_key(self.mission.name, "*", "status"), self._on)
+
+    def _on(self, sample: Any) -> None:
+        try:
+            status = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        with self._lock:
+            self.last = status
+
+    def line(self) -> str | None:
+        with self._lock:
+            s = self.last
+        if s is None:
+            return None
+        remaining = ", ".join(f"{k} {v / 1e3:.1f} kbit" for k, v in (s.get("remaining_bits") or {}).items())
+        return (f"t={s.get('mission_time_s', 0.0):6.1f} s  phase {s.get('phase', '?'):<9}  mode {s.get('mode', '?')}"
+                f"  armed {s.get('armed')}  remaining {remaining}  replans {s.get('replans')}")  # fmt: skip
+
+    def stop(self) -> None:
+        if self._session is not None:
+            self._sub.undeclare()
+            self._session.close()
+
+
+def run(mission_path: str, out: Path, planner: str, node_power_mw: float | None, time_limit_s: float) -> int:
+    mission = Mission.from_file(mission_path)
+    if node_power_mw is not None:
+        mission = mission.with_node_power(node_power_mw)
+    out.mkdir(parents=True, exist_ok=True)
+    mav_port, zenoh_port = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
+    hub_cfg, peer_cfg = _zenoh_files(out, zenoh_port)
+    recording_id, epoch = str(uuid.uuid4()), time.time()
+    common = ["--recording-id", recording_id, "--epoch-s", repr(epoch)]
+    if node_power_mw is not None:
+        common += ["--node-power-mw", repr(node_power_mw)]
+    py = [sys.executable, "-m", "companion.cli"]
+    sim_cmd = [*py, "sim", mission_path, "--mavlink", f"udpout:127.0.0.1:{mav_port}", "--zenoh", str(peer_cfg),
+               "--truth-out", str(out / "truth.jsonl"), "--rerun-out", str(out / "sim.rrd"), *common]  # fmt: skip
+    comp_cmd = [*py, "companion", mission_path, "--mavlink", f"udpin:127.0.0.1:{mav_port}", "--zenoh", str(hub_cfg),
+                "--out", str(out), "--planner", planner, "--time-limit-s", repr(time_limit_s), *common]  # fmt: skip
+    sim_log, comp_log = (out / "sim.log").open("w"), (out / "companion.log").open("w")
+    print(f"corridor sitl: {mission.name}, planner {planner}, MAVLink udp {mav_port}, Zenoh tcp {zenoh_port}, "
+          f"output in {out}", flush=True)  # fmt: skip
+    comp = subprocess.Popen(comp_cmd, stdout=comp_log, stderr=subprocess.STDOUT)
+    sim = subprocess.Popen(sim_cmd, stdout=sim_log, stderr=subprocess.STDOUT)
+    progress = _Progress(mission, zenoh_port)
+    stop = threading.Event()
+
+    def forward(signum: int, _frame: object) -> None:
+        stop.set()
+        if comp.poll() is None:
+            comp.send_signal(signal.SIGINT)
+
+    old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        progress.start()
+        deadline = time.monotonic() + time_limit_s + 180.0
+        next_print = time.monotonic() + 2.0
+        while comp.poll() is None and time.monotonic() < deadline:
+            if sim.poll() is not None:
+                print("corridor sitl: the simulator exited early; see sim.log", flush=True)
+                comp.send_signal(signal.SIGINT)
+                break
+            if time.monotonic() >= next_print:
+                next_print += 2.0
+                line = progress.line()
+                if line:
+                    print(line, flush=True)
+            time.sleep(0.1)
+        if comp.poll() is None:
+            comp.send_signal(signal.SIGINT)
+        comp.wait(30)
+    finally:
+        progress.stop()
+        if sim.poll() is None:
+            sim.send_signal(signal.SIGINT)
+        try:
+            sim.wait(30)
+        except subprocess.TimeoutExpired:
+            sim.kill()
+        for s, handler in old.items():
+            signal.signal(s, handler)
+        sim_log.close()
+        comp_log.close()
+    truth_path, comp_path = out / "truth.jsonl", out / "companion.json"
+    truth = [json.loads(line) for line in truth_path.read_text().splitlines()] if truth_path.exists() else []
+    companion = json.loads(comp_path.read_text()) if comp_path.exists() else {"exit": "crashed"}
+    summary = summarize(mission, truth, companion)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    mt = summary.get("mission_time_s")
+    print(f"corridor sitl: {'completed' if summary['completed'] else 'NOT completed'} ({summary['exit']}), "
+          + (f"mission time {mt:.1f} s = {mt / summary['lower_bound_s']:.2f} × lower bound, " if mt else "")
+          + ", ".join(f"{k} {v / 1e3:.1f}/{summary['bits_required'][k] / 1e3:.1f} kbit"
+                      for k, v in summary["bits_collected"].items())
+          + f"; wrote {out / 'summary.json'}", flush=True)  # fmt: skip
+    return 0 if summary["completed"] else 1
