@@ -78,8 +78,12 @@ class Sink:
             self.rec.scalar(f"remaining_bits/{node.id}", remaining)
             self.rec.scalar(f"rate_bps/{node.id}", self.ingest.rate_bps[node.id])
         for key, track in self.ingest.tracks.items():
-            self.rec.points(f"world/reports/{key}", track.position_m, (255, 165, 0) if key.startswith("node")
-                            else (220, 20, 60), radius=4.0)  # fmt: skip
+            self.rec.points(
+                f"world/reports/{key}",
+                track.position_m,
+                (255, 165, 0) if key.startswith("node") else (220, 20, 60),
+                radius=4.0,
+            )
         rejected = self.ingest.counters.rejected_total
         self.rec.scalar("rejected_reports", rejected)
 
@@ -117,9 +121,18 @@ class Sink:
         self.publish(bus.uav_key(self.mission.name, UAV_ID, "status"), status)
 
 
-def run(mission: Mission, mavlink_url: str, zenoh_config: str | None, out_dir: Path, planner_name: str,
-        stop: threading.Event, recording_id: str | None = None, epoch_s: float | None = None,
-        time_limit_s: float = 600.0, link_wait_s: float = 30.0) -> tuple[ExitReason, dict]:  # fmt: skip
+def run(
+    mission: Mission,
+    mavlink_url: str,
+    zenoh_config: str | None,
+    out_dir: Path,
+    planner_name: str,
+    stop: threading.Event,
+    recording_id: str | None = None,
+    epoch_s: float | None = None,
+    time_limit_s: float = 600.0,
+    link_wait_s: float = 30.0,
+) -> tuple[ExitReason, dict]:
     """Fly the mission; returns the exit reason and the loop's summary (also written to out_dir)."""
     import zenoh
 
@@ -148,8 +161,15 @@ def run(mission: Mission, mavlink_url: str, zenoh_config: str | None, out_dir: P
         ingest = Ingest(mission)
         sink = Sink(mission, recorder, ingest, publish, epoch)
         link.on_position = sink.on_position
-        loop = FlightLoop(mission, make_planner(planner_name, mission), link, ingest, inbox.drain, sink,
-                          LoopConfig(time_limit_s=time_limit_s, link_wait_s=link_wait_s))  # fmt: skip
+        loop = FlightLoop(
+            mission,
+            make_planner(planner_name, mission),
+            link,
+            ingest,
+            inbox.drain,
+            sink,
+            LoopConfig(time_limit_s=time_limit_s, link_wait_s=link_wait_s),
+        )
         reason = loop.run(stop)
         summary = {"mission": mission.name, "planner": planner_name, **loop.summary()}
         (out_dir / "companion.json").write_text(json.dumps(summary, indent=1) + "\n")

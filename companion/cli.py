@@ -93,8 +93,15 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from sim.app import Simulator  # the simulator is imported only by this subcommand
 
     mission = _mission(args.mission, args.node_power_mw)
-    sim = Simulator(mission, args.mavlink or None, args.zenoh, truth_out=args.truth_out, rerun_out=args.rerun_out,
-                    recording_id=args.recording_id, epoch_s=args.epoch_s)  # fmt: skip
+    sim = Simulator(
+        mission,
+        args.mavlink or None,
+        args.zenoh,
+        truth_out=args.truth_out,
+        rerun_out=args.rerun_out,
+        recording_id=args.recording_id,
+        epoch_s=args.epoch_s,
+    )
     sim.run(_stop_on_signals())
     return EXIT_OK
 
@@ -105,11 +112,23 @@ def cmd_companion(args: argparse.Namespace) -> int:
 
     mission = _mission(args.mission, args.node_power_mw)
     print(f"corridor companion: {mission.name}, autopilot on {args.mavlink}, writing {args.out}", flush=True)
-    reason, summary = app.run(mission, args.mavlink, args.zenoh, Path(args.out), args.planner, _stop_on_signals(),
-                              args.recording_id, args.epoch_s, args.time_limit_s, args.link_wait_s)  # fmt: skip
-    print(f"corridor companion: exit: {reason.value}"
-          + (f", mission time {summary['mission_time_s']:.1f} s" if summary.get("mission_time_s") else ""),
-          flush=True)  # fmt: skip
+    reason, summary = app.run(
+        mission,
+        args.mavlink,
+        args.zenoh,
+        Path(args.out),
+        args.planner,
+        _stop_on_signals(),
+        args.recording_id,
+        args.epoch_s,
+        args.time_limit_s,
+        args.link_wait_s,
+    )
+    print(
+        f"corridor companion: exit: {reason.value}"
+        + (f", mission time {summary['mission_time_s']:.1f} s" if summary.get("mission_time_s") else ""),
+        flush=True,
+    )
     return EXIT_OK if reason is ExitReason.COMPLETED else EXIT_FAILED
 
 

@@ -213,8 +213,15 @@ def initial_path(req: PlanRequest) -> InitialPath:
     return InitialPath(tuple(legs), densify(legs, req), req.mission.planner.slot_s, order)
 
 
-def boundary_at_altitude(req: PlanRequest, node: int, altitude_m: float, t_s: float, angles: int = 72,
-                         max_radius_m: float = 1500.0, samples: int = 300) -> np.ndarray:  # fmt: skip
+def boundary_at_altitude(
+    req: PlanRequest,
+    node: int,
+    altitude_m: float,
+    t_s: float,
+    angles: int = 72,
+    max_radius_m: float = 1500.0,
+    samples: int = 300,
+) -> np.ndarray:
     """The corridor's first boundary around the node's predicted position at an altitude.
 
     Along ``angles`` rays from above the node, the first radius where the rate

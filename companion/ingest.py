@@ -217,15 +217,17 @@ class Ingest:
         """Motion models of every node and jammer: track predictions, or the mission's
         initial position (static) for an entity not reported yet."""
         nodes = tuple(
-            TrackPrediction(self.tracks[f"node/{n.id}"], self.tracker) if f"node/{n.id}" in self.tracks
+            TrackPrediction(self.tracks[f"node/{n.id}"], self.tracker)
+            if f"node/{n.id}" in self.tracks
             else Static(n.position_m)
             for n in self.mission.nodes
-        )  # fmt: skip
+        )
         jammers = tuple(
-            TrackPrediction(self.tracks[f"jammer/{j.id}"], self.tracker) if f"jammer/{j.id}" in self.tracks
+            TrackPrediction(self.tracks[f"jammer/{j.id}"], self.tracker)
+            if f"jammer/{j.id}" in self.tracks
             else Static(j.position_m)
             for j in self.mission.jammers
-        )  # fmt: skip
+        )
         return nodes, jammers
 
     def take_surprises(self) -> list[str]:
@@ -248,8 +250,11 @@ class ZenohInbox:
         self._subscribers: list[Any] = []
 
     def subscribe(self, session: Any) -> None:
-        for pattern in (f"corridor/{self.fleet}/node/*/report", f"corridor/{self.fleet}/jammer/*/report",
-                        f"corridor/{self.fleet}/radio/*"):  # fmt: skip
+        for pattern in (
+            f"corridor/{self.fleet}/node/*/report",
+            f"corridor/{self.fleet}/jammer/*/report",
+            f"corridor/{self.fleet}/radio/*",
+        ):
             self._subscribers.append(session.declare_subscriber(pattern, self._on_sample))
 
     def _on_sample(self, sample: Any) -> None:

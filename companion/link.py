@@ -66,8 +66,9 @@ class Telemetry:
 
 
 class VehicleLink:
-    def __init__(self, url: str, mission: Mission, system_id: int = SYSTEM_ID,
-                 component_id: int = COMPONENT_ID) -> None:  # fmt: skip
+    def __init__(
+        self, url: str, mission: Mission, system_id: int = SYSTEM_ID, component_id: int = COMPONENT_ID
+    ) -> None:
         if (system_id, component_id) in ((245, 190), (255, 190), (1, 1)):
             raise ValueError(f"MAVLink ids {system_id}/{component_id} are reserved for a GCS or the autopilot")
         self.url = url
@@ -83,9 +84,13 @@ class VehicleLink:
         self.on_position: Any = None  # called with (position_m, velocity_m_s, now_s) on every sample
 
     def open(self) -> None:
-        self.conn = mavutil.mavlink_connection(self.url, source_system=self.system_id,
-                                               source_component=self.component_id, dialect="common",
-                                               autoreconnect=True)  # fmt: skip
+        self.conn = mavutil.mavlink_connection(
+            self.url,
+            source_system=self.system_id,
+            source_component=self.component_id,
+            dialect="common",
+            autoreconnect=True,
+        )
 
     def close(self) -> None:
         if self.conn is not None:
@@ -153,8 +158,9 @@ class VehicleLink:
 
     # ---------------------------------------------------------------- sending
     def heartbeat(self) -> None:
-        self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
-                                     mavlink.MAV_STATE_ACTIVE)  # fmt: skip
+        self.conn.mav.heartbeat_send(
+            mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE
+        )
 
     def command(self, command: int, *params: float) -> None:
         """Send COMMAND_LONG (unused params NaN); its ack lands in ``acks[command]``."""
@@ -167,12 +173,21 @@ class VehicleLink:
 
     def takeoff(self, altitude_m: float) -> None:
         """Take off to ``altitude_m`` in the mission's ENU frame (PX4 wants AMSL)."""
-        self.command(mavlink.MAV_CMD_NAV_TAKEOFF, math.nan, math.nan, math.nan, math.nan, math.nan, math.nan,
-                     self.mission.origin.alt_m + altitude_m)  # fmt: skip
+        self.command(
+            mavlink.MAV_CMD_NAV_TAKEOFF,
+            math.nan,
+            math.nan,
+            math.nan,
+            math.nan,
+            math.nan,
+            math.nan,
+            self.mission.origin.alt_m + altitude_m,
+        )
 
     def set_mode(self, main: int, sub: int = 0) -> None:
-        self.command(mavlink.MAV_CMD_DO_SET_MODE, float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main),
-                     float(sub))  # fmt: skip
+        self.command(
+            mavlink.MAV_CMD_DO_SET_MODE, float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub)
+        )
 
     def hold(self) -> None:
         self.set_mode(PX4_MAIN_AUTO, PX4_SUB_LOITER)
@@ -183,14 +198,23 @@ class VehicleLink:
     def land(self) -> None:
         self.command(mavlink.MAV_CMD_NAV_LAND)
 
-    def setpoint(self, position_m: np.ndarray, velocity_m_s: np.ndarray, acceleration_m_s2: np.ndarray,
-                 time_boot_ms: int = 0) -> None:  # fmt: skip
+    def setpoint(
+        self, position_m: np.ndarray, velocity_m_s: np.ndarray, acceleration_m_s2: np.ndarray, time_boot_ms: int = 0
+    ) -> None:
         """Position, velocity and acceleration feed-forward, mission ENU → the autopilot's NED."""
         p = frames.enu_to_ned(np.asarray(position_m) - self.offset_m)
         v = frames.enu_to_ned(velocity_m_s)
         a = frames.enu_to_ned(acceleration_m_s2)
         self.conn.mav.set_position_target_local_ned_send(
-            time_boot_ms & 0xFFFFFFFF, self.target_system, mavlink.MAV_COMP_ID_AUTOPILOT1,
-            mavlink.MAV_FRAME_LOCAL_NED, MASK_POS_VEL_ACC, *p, *v, *a, 0.0, 0.0,
-        )  # fmt: skip
+            time_boot_ms & 0xFFFFFFFF,
+            self.target_system,
+            mavlink.MAV_COMP_ID_AUTOPILOT1,
+            mavlink.MAV_FRAME_LOCAL_NED,
+            MASK_POS_VEL_ACC,
+            *p,
+            *v,
+            *a,
+            0.0,
+            0.0,
+        )
         self.setpoints_sent += 1

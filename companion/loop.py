@@ -135,9 +135,17 @@ class Stats:
 
 
 class FlightLoop:
-    def __init__(self, mission: Mission, planner: Planner, link: VehicleLink, ingest: Ingest,
-                 drain: Any, sink: Sink, config: LoopConfig = LoopConfig(),
-                 clock: Any = time.time) -> None:  # fmt: skip
+    def __init__(
+        self,
+        mission: Mission,
+        planner: Planner,
+        link: VehicleLink,
+        ingest: Ingest,
+        drain: Any,
+        sink: Sink,
+        config: LoopConfig = LoopConfig(),
+        clock: Any = time.time,
+    ) -> None:
         self.mission, self.link, self.ingest, self.drain, self.sink = mission, link, ingest, drain, sink
         self.cfg = config
         self.clock = clock
@@ -284,8 +292,11 @@ class FlightLoop:
             elif self._retry(now):
                 self._last_cmd = now + 4.0  # say it every 5 s
                 what = "heartbeat" if not self.link.connected(now) else "home position and local position"
-                self.sink("event", text=f"waiting for the autopilot's {what} on {self.link.url} "
-                                        f"({now - self._phase_since:.0f} s)", level="WARN")  # fmt: skip
+                self.sink(
+                    "event",
+                    text=f"waiting for the autopilot's {what} on {self.link.url} ({now - self._phase_since:.0f} s)",
+                    level="WARN",
+                )
             return
         if not self.link.connected(now, self.cfg.link_timeout_s) and self.phase is not Phase.DONE:
             log.error("no heartbeat from the autopilot for %.1f s", self.cfg.link_timeout_s)
@@ -390,7 +401,8 @@ class FlightLoop:
             "mission_start_wall_s": self.stats.mission_start_s,
             "completed_wall_s": self.stats.completed_s,
             "mission_time_s": (self.stats.completed_s - self.stats.mission_start_s)
-            if self.stats.completed_s and self.stats.mission_start_s else None,
+            if self.stats.completed_s and self.stats.mission_start_s
+            else None,
             "replans": self.stats.replans,
             "replans_adopted": self.stats.replans_adopted,
             "replans_late": self.stats.replans_late,
@@ -400,12 +412,14 @@ class FlightLoop:
             "setpoint_rate_hz": rate,
             "setpoint_max_gap_ms": float(gaps.max() * 1e3) if gaps.size else None,
             "setpoint_jitter_p99_ms": float(np.percentile(np.abs(gaps - 1.0 / self.cfg.setpoint_hz), 99) * 1e3)
-            if gaps.size else None,
+            if gaps.size
+            else None,
             "report_to_plan_ms_p95": float(np.percentile(np.asarray(self.stats.report_to_plan_s) * 1e3, 95))
-            if self.stats.report_to_plan_s else None,
+            if self.stats.report_to_plan_s
+            else None,
             "rejected_reports": self.ingest.counters.rejected_total,
             "rejected_by_kind": dict(self.ingest.counters.rejected),
             "accepted_reports": self.ingest.counters.accepted,
             "telemetry_samples": self.link.telemetry.position_samples,
             "bits_received": dict(self.ingest.bits_received),
-        }  # fmt: skip
+        }

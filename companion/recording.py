@@ -75,23 +75,35 @@ class Recorder:
     def mission(self, mission: Mission) -> None:
         rr = self.rr
         u = mission.uav
-        self.rec.log("world/mission/start_end", rr.Points3D([u.start_m, u.end_m], radii=4.0,
-                                                            labels=["start", "end"], colors=[[255, 0, 0]]),
-                     static=True)  # fmt: skip
+        self.rec.log(
+            "world/mission/start_end",
+            rr.Points3D([u.start_m, u.end_m], radii=4.0, labels=["start", "end"], colors=[[255, 0, 0]]),
+            static=True,
+        )
         (x0, y0), (x1, y1) = u.geofence_m
         fence = [[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0], [x0, y0, 0]]
         self.rec.log("world/mission/geofence", rr.LineStrips3D([fence], colors=[[200, 200, 200]]), static=True)
         for ob in mission.obstacles:
             self.rec.log(
                 f"world/obstacles/{ob.id}",
-                rr.Cylinders3D(lengths=[ob.height_m], radii=[ob.radius_m],
-                               centers=[[ob.center_m[0], ob.center_m[1], ob.height_m / 2]],
-                               colors=[[120, 120, 140, 160]], fill_mode="solid"),
+                rr.Cylinders3D(
+                    lengths=[ob.height_m],
+                    radii=[ob.radius_m],
+                    centers=[[ob.center_m[0], ob.center_m[1], ob.height_m / 2]],
+                    colors=[[120, 120, 140, 160]],
+                    fill_mode="solid",
+                ),
                 static=True,
-            )  # fmt: skip
+            )
 
-    def points(self, entity: str, positions_m: np.ndarray, color: tuple[int, int, int], radius: float = 3.0,
-               labels: list[str] | None = None) -> None:  # fmt: skip
+    def points(
+        self,
+        entity: str,
+        positions_m: np.ndarray,
+        color: tuple[int, int, int],
+        radius: float = 3.0,
+        labels: list[str] | None = None,
+    ) -> None:
         self.rec.log(entity, self.rr.Points3D(np.atleast_2d(positions_m), radii=radius, colors=[color], labels=labels))
 
     def line(self, entity: str, points_m: np.ndarray, color: tuple[int, int, int], static: bool = False) -> None:

@@ -74,8 +74,9 @@ def summarize(mission: Mission, truth: list[dict], companion: dict) -> dict[str,
         pos = np.array([r["position_m"] for r in truth])
         out["min_obstacle_clearance_m"] = (
             float(clearance_m(pos, mission.obstacles, mission.planner.safe_distance_m).min())
-            if mission.obstacles else None
-        )  # fmt: skip
+            if mission.obstacles
+            else None
+        )
     if len(rows) > 2:
         t = np.array([r["t_s"] for r in rows])
         p = np.array([r["position_m"] for r in rows])
@@ -88,8 +89,17 @@ def summarize(mission: Mission, truth: list[dict], companion: dict) -> dict[str,
         (x0, y0), (x1, y1) = mission.uav.geofence_m
         out["geofence_ok"] = bool(np.all((p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1)))
         out["end_error_m"] = float(np.linalg.norm(p[-1] - np.asarray(mission.uav.end_m)))
-    for key in ("replans", "replan_ms", "setpoint_rate_hz", "setpoint_max_gap_ms", "setpoint_jitter_p99_ms",
-                "report_to_plan_ms_p95", "rejected_reports", "rejected_by_kind", "telemetry_samples"):  # fmt: skip
+    for key in (
+        "replans",
+        "replan_ms",
+        "setpoint_rate_hz",
+        "setpoint_max_gap_ms",
+        "setpoint_jitter_p99_ms",
+        "report_to_plan_ms_p95",
+        "rejected_reports",
+        "rejected_by_kind",
+        "telemetry_samples",
+    ):
         out[key] = companion.get(key)
     delivered = all(out["bits_collected"][n.id] >= n.data_bits - 1e-6 for n in mission.nodes)
     out["completed"] = bool(companion.get("completed")) and delivered
@@ -125,8 +135,10 @@ class _Progress:
         if s is None:
             return None
         remaining = ", ".join(f"{k} {v / 1e3:.1f} kbit" for k, v in (s.get("remaining_bits") or {}).items())
-        return (f"t={s.get('mission_time_s', 0.0):6.1f} s  phase {s.get('phase', '?'):<9}  mode {s.get('mode', '?')}"
-                f"  armed {s.get('armed')}  remaining {remaining}  replans {s.get('replans')}")  # fmt: skip
+        return (
+            f"t={s.get('mission_time_s', 0.0):6.1f} s  phase {s.get('phase', '?'):<9}  mode {s.get('mode', '?')}"
+            f"  armed {s.get('armed')}  remaining {remaining}  replans {s.get('replans')}"
+        )
 
     def stop(self) -> None:
         if self._session is not None:
@@ -146,13 +158,42 @@ def run(mission_path: str, out: Path, planner: str, node_power_mw: float | None,
     if node_power_mw is not None:
         common += ["--node-power-mw", repr(node_power_mw)]
     py = [sys.executable, "-m", "companion.cli"]
-    sim_cmd = [*py, "sim", mission_path, "--mavlink", f"udpout:127.0.0.1:{mav_port}", "--zenoh", str(peer_cfg),
-               "--truth-out", str(out / "truth.jsonl"), "--rerun-out", str(out / "sim.rrd"), *common]  # fmt: skip
-    comp_cmd = [*py, "companion", mission_path, "--mavlink", f"udpin:127.0.0.1:{mav_port}", "--zenoh", str(hub_cfg),
-                "--out", str(out), "--planner", planner, "--time-limit-s", repr(time_limit_s), *common]  # fmt: skip
+    sim_cmd = [
+        *py,
+        "sim",
+        mission_path,
+        "--mavlink",
+        f"udpout:127.0.0.1:{mav_port}",
+        "--zenoh",
+        str(peer_cfg),
+        "--truth-out",
+        str(out / "truth.jsonl"),
+        "--rerun-out",
+        str(out / "sim.rrd"),
+        *common,
+    ]
+    comp_cmd = [
+        *py,
+        "companion",
+        mission_path,
+        "--mavlink",
+        f"udpin:127.0.0.1:{mav_port}",
+        "--zenoh",
+        str(hub_cfg),
+        "--out",
+        str(out),
+        "--planner",
+        planner,
+        "--time-limit-s",
+        repr(time_limit_s),
+        *common,
+    ]
     sim_log, comp_log = (out / "sim.log").open("w"), (out / "companion.log").open("w")
-    print(f"corridor sitl: {mission.name}, planner {planner}, MAVLink udp {mav_port}, Zenoh tcp {zenoh_port}, "
-          f"output in {out}", flush=True)  # fmt: skip
+    print(
+        f"corridor sitl: {mission.name}, planner {planner}, MAVLink udp {mav_port}, Zenoh tcp {zenoh_port}, "
+        f"output in {out}",
+        flush=True,
+    )
     comp = subprocess.Popen(comp_cmd, stdout=comp_log, stderr=subprocess.STDOUT)
     sim = subprocess.Popen(sim_cmd, stdout=sim_log, stderr=subprocess.STDOUT)
     progress = _Progress(mission, zenoh_port)
@@ -200,9 +241,14 @@ def run(mission_path: str, out: Path, planner: str, node_power_mw: float | None,
     summary = summarize(mission, truth, companion)
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     mt = summary.get("mission_time_s")
-    print(f"corridor sitl: {'completed' if summary['completed'] else 'NOT completed'} ({summary['exit']}), "
-          + (f"mission time {mt:.1f} s = {mt / summary['lower_bound_s']:.2f} × lower bound, " if mt else "")
-          + ", ".join(f"{k} {v / 1e3:.1f}/{summary['bits_required'][k] / 1e3:.1f} kbit"
-                      for k, v in summary["bits_collected"].items())
-          + f"; wrote {out / 'summary.json'}", flush=True)  # fmt: skip
+    print(
+        f"corridor sitl: {'completed' if summary['completed'] else 'NOT completed'} ({summary['exit']}), "
+        + (f"mission time {mt:.1f} s = {mt / summary['lower_bound_s']:.2f} × lower bound, " if mt else "")
+        + ", ".join(
+            f"{k} {v / 1e3:.1f}/{summary['bits_required'][k] / 1e3:.1f} kbit"
+            for k, v in summary["bits_collected"].items()
+        )
+        + f"; wrote {out / 'summary.json'}",
+        flush=True,
+    )
     return 0 if summary["completed"] else 1

@@ -18,26 +18,45 @@ def free_port(kind: int = socket.SOCK_DGRAM) -> int:
 
 
 def zenoh_peer_config(path: Path, hub_port: int) -> Path:
-    path.write_text(json.dumps({
-        "mode": "peer",
-        "scouting": {"multicast": {"enabled": False}},
-        "listen": {"endpoints": []},
-        "connect": {"endpoints": [f"tcp/127.0.0.1:{hub_port}"]},
-    }))  # fmt: skip
+    path.write_text(
+        json.dumps(
+            {
+                "mode": "peer",
+                "scouting": {"multicast": {"enabled": False}},
+                "listen": {"endpoints": []},
+                "connect": {"endpoints": [f"tcp/127.0.0.1:{hub_port}"]},
+            }
+        )
+    )
     return path
 
 
 class SimProcess:
     """``corridor sim`` in a subprocess; stopped with SIGINT (a clean exit)."""
 
-    def __init__(self, mission: Path, tmp: Path, mavlink_port: int | None = None, zenoh_port: int | None = None,
-                 truth: bool = False) -> None:  # fmt: skip
+    def __init__(
+        self,
+        mission: Path,
+        tmp: Path,
+        mavlink_port: int | None = None,
+        zenoh_port: int | None = None,
+        truth: bool = False,
+    ) -> None:
         self.mavlink_port = mavlink_port or free_port()
         self.zenoh_port = zenoh_port or free_port(socket.SOCK_STREAM)
         self.truth_path = tmp / "truth.jsonl" if truth else None
         cfg = zenoh_peer_config(tmp / "zenoh-peer.json5", self.zenoh_port)
-        self.args = [sys.executable, "-m", "companion.cli", "sim", str(mission),
-                     "--mavlink", f"udpout:127.0.0.1:{self.mavlink_port}", "--zenoh", str(cfg)]  # fmt: skip
+        self.args = [
+            sys.executable,
+            "-m",
+            "companion.cli",
+            "sim",
+            str(mission),
+            "--mavlink",
+            f"udpout:127.0.0.1:{self.mavlink_port}",
+            "--zenoh",
+            str(cfg),
+        ]
         if self.truth_path is not None:
             self.args += ["--truth-out", str(self.truth_path)]
         self.log_path = tmp / "sim.log"

@@ -45,8 +45,9 @@ async def _fly(port: int) -> dict:
         system = await sdk.first_autopilot(timeout_s=15.0)
         assert system is not None
         action, offboard, tel = ActionAsync(system), OffboardAsync(system), TelemetryAsync(system)
-        health = await _first(tel.subscribe_health(), lambda h: h.is_global_position_ok and h.is_home_position_ok
-                              and h.is_armable)  # fmt: skip
+        health = await _first(
+            tel.subscribe_health(), lambda h: h.is_global_position_ok and h.is_home_position_ok and h.is_armable
+        )
         assert health is not None
         out["home"] = await tel.home()
         out["battery_start"] = (await tel.battery()).remaining_percent
@@ -65,8 +66,17 @@ async def _fly(port: int) -> dict:
             end = time.monotonic() + 20.0
             while time.monotonic() < end:
                 pv = await tel.position_velocity_ned()
-                out["samples"].append((time.time(), pv.position.north_m, pv.position.east_m, pv.position.down_m,
-                                       pv.velocity.north_m_s, pv.velocity.east_m_s, pv.velocity.down_m_s))  # fmt: skip
+                out["samples"].append(
+                    (
+                        time.time(),
+                        pv.position.north_m,
+                        pv.position.east_m,
+                        pv.position.down_m,
+                        pv.velocity.north_m_s,
+                        pv.velocity.east_m_s,
+                        pv.velocity.down_m_s,
+                    )
+                )
                 err = math.hypot(pv.position.north_m - north, pv.position.east_m - east)
                 speed = math.hypot(pv.velocity.north_m_s, pv.velocity.east_m_s)
                 if err < 0.3 and speed < 0.3:

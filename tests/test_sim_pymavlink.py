@@ -23,8 +23,9 @@ OFFBOARD, AUTO, LOITER = 6, 4, 3
 
 class Client:
     def __init__(self, port: int) -> None:
-        self.m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=42, source_component=191,
-                                            dialect="common")  # fmt: skip
+        self.m = mavutil.mavlink_connection(
+            f"udpin:127.0.0.1:{port}", source_system=42, source_component=191, dialect="common"
+        )
         hb = self.m.wait_heartbeat(timeout=15)
         assert hb is not None and hb.get_srcSystem() == 1 and hb.autopilot == mavlink.MAV_AUTOPILOT_PX4
 
@@ -52,8 +53,9 @@ class Client:
         assert hb is not None
         return (hb.custom_mode >> 16) & 0xFF, (hb.custom_mode >> 24) & 0xFF
 
-    def setpoint(self, north: float, east: float, down: float, mask: int = 0x09F8, frame: int = 1,
-                 vel: tuple = (0.0, 0.0, 0.0)) -> None:  # fmt: skip
+    def setpoint(
+        self, north: float, east: float, down: float, mask: int = 0x09F8, frame: int = 1, vel: tuple = (0.0, 0.0, 0.0)
+    ) -> None:
         self.m.mav.set_position_target_local_ned_send(0, 1, 1, frame, mask, north, east, down, *vel, 0, 0, 0, 0, 0)
 
     def position(self) -> np.ndarray:
@@ -158,8 +160,10 @@ def _random_message(rng: np.random.Generator, classes: list):
         else:
             bits = int(ftype.replace("uint", "").replace("int", "").replace("_t", ""))
             lo, hi = (0, 2**bits) if ftype.startswith("u") else (-(2 ** (bits - 1)), 2 ** (bits - 1))
-            vals = [int(rng.integers(lo, hi, dtype=np.int64 if bits < 64 else np.uint64)) if bits < 64 else 0
-                    for _ in range(n)]  # fmt: skip
+            vals = [
+                int(rng.integers(lo, hi, dtype=np.int64 if bits < 64 else np.uint64)) if bits < 64 else 0
+                for _ in range(n)
+            ]
         values.append(vals if length else vals[0])
     return cls(*values)
 

@@ -48,8 +48,12 @@ def test_reports_and_radio_on_zenoh(tmp_path: Path) -> None:
     finally:
         sub.undeclare()
         hub.close()
-    keys = {"corridor/reference/node/n1/report", "corridor/reference/jammer/j1/report",
-            "corridor/reference/jammer/j2/report", "corridor/reference/radio/n1"}  # fmt: skip
+    keys = {
+        "corridor/reference/node/n1/report",
+        "corridor/reference/jammer/j1/report",
+        "corridor/reference/jammer/j2/report",
+        "corridor/reference/radio/n1",
+    }
     assert keys <= set(got)
     truth = {"n1": [450.0, 350.0], "j1": [250.0, 550.0], "j2": [700.0, 600.0]}
     errors = []
