@@ -139,6 +139,20 @@ def cmd_sitl(args: argparse.Namespace) -> int:
     return sitl.run(args.mission, Path(args.out), args.planner, args.node_power_mw, args.time_limit_s)
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    from sim import report  # the evaluator flies the simulator in-process: imported by this subcommand only
+
+    _mission(args.mission)
+    powers = [float(x) for x in args.node_power_mw.split(",")] if args.node_power_mw else None
+    planners = [p.strip() for p in args.planners.split(",") if p.strip()]
+    from companion.planners import PLANNERS, PlannerError
+
+    unknown = [p for p in planners if p not in PLANNERS]
+    if unknown:
+        raise PlannerError(f"unknown planner {unknown[0]!r} (expected one of {', '.join(PLANNERS)})")
+    return report.run(args.mission, planners, powers, args.seeds, Path(args.out))
+
+
 def build_parser() -> argparse.ArgumentParser:
     from companion.planners import PLANNERS
 
@@ -197,6 +211,14 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--node-power-mw", type=float, default=None)
     t.add_argument("--time-limit-s", type=float, default=300.0)
     t.set_defaults(func=cmd_sitl)
+
+    e = sub.add_parser("eval", help="planners × node powers × seeds in-process on a virtual clock")
+    e.add_argument("mission")
+    e.add_argument("--planners", default="cfc-sca-fast,astar-sca,dwa,oracle")
+    e.add_argument("--node-power-mw", default=None, help="comma-separated, e.g. 100,200,500 (default: the file's)")
+    e.add_argument("--seeds", type=int, default=1)
+    e.add_argument("--out", default="runs/eval")
+    e.set_defaults(func=cmd_eval)
     return parser
 
 

@@ -16,18 +16,28 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from companion.corridor import initial_path
+from companion.corridor import InitialPath, initial_path
 from companion.kinematics import Trajectory, rest_to_rest_time_s, rollout
 from companion.mission import Mission
 from companion.obstacles import correct
 from companion.plan import Plan, expected_bits
 from companion.safety import violations
-from companion.sca import ConvexSubproblem, ScaConfig, SolveStatus, Subproblem, SubSolution, intervals_for
+from companion.sca import (
+    ConvexSubproblem,
+    ScaConfig,
+    SolveStatus,
+    Subproblem,
+    SubSolution,
+    intervals_for,
+    ladder_sizes,
+    subproblem,
+)
 from companion.scene import PlanRequest
 
 log = logging.getLogger(__name__)
@@ -80,32 +90,27 @@ class CfcScaPlanner:
     """
 
     def __init__(
-        self, mission: Mission, name: str, coarse: ScaConfig, fine: ScaConfig | None = None, warm_iterations: int = 1
+        self,
+        mission: Mission,
+        name: str,
+        coarse: ScaConfig,
+        fine: ScaConfig | None = None,
+        warm_iterations: int = 1,
+        initial: Callable[[PlanRequest], InitialPath] | None = None,
+        wants_truth: bool = False,
     ) -> None:
         self.name = name
         self.mission = mission
         self.coarse = coarse
         self.fine = fine
         self.warm_iterations = warm_iterations
-        self._problems: dict[tuple[int, int], ConvexSubproblem] = {}
+        self.initial = initial or cfc_initial_path
+        self.wants_truth = wants_truth  # the oracle: the caller gives it the true motion
 
     # ---------------------------------------------------------------- helpers
-    def problem(self, config: ScaConfig, intervals: int, reuse_any: bool = False) -> ConvexSubproblem:
-        """A built subproblem with at least ``intervals`` intervals (cached).
-
-        A cached one is reused when it is not much larger (padding costs solve
-        time), or whenever one fits with ``reuse_any`` (replans: building costs
-        far more than padding).
-        """
-        key = config.interval_slots
-        fits = [n for (m, n) in self._problems if m == key and n >= intervals]
-        if fits and (reuse_any or min(fits) <= 1.6 * intervals + 10):
-            return self._problems[(key, min(fits))]
-        size = math.ceil(intervals * 1.1) + 2
-        prob = ConvexSubproblem(self.mission, size, config)
-        log.debug("built %s subproblem (%d × %d slots) in %.3f s", self.name, size, key, prob.build_time_s)
-        self._problems[(key, size)] = prob
-        return prob
+    def problem(self, config: ScaConfig, intervals: int) -> ConvexSubproblem:
+        """A built subproblem with at least ``intervals`` intervals (see :func:`sca.subproblem`)."""
+        return subproblem(self.mission, intervals, config)
 
     def prepare(self, req: PlanRequest) -> float:
         """Build the subproblem a cold plan from ``req`` needs; returns the seconds spent.
@@ -115,22 +120,19 @@ class CfcScaPlanner:
         the companion does it before flight.
         """
         t0 = time.perf_counter()
-        path = correct(initial_path(req), req)
+        path = self.initial(req)
         self.problem(self.coarse, intervals_for(path.slots * self.mission.planner.slot_s, self.mission, self.coarse))
         return time.perf_counter() - t0
 
-    def prepare_replans(self, plan: Plan, ratio: float = 1.6) -> float:
-        """Build a ladder of smaller subproblems for the replans along ``plan``.
+    def prepare_replans(self, plan: Plan) -> float:
+        """Build every ladder size the replans along ``plan`` can ask for; returns the seconds.
 
-        Replans reuse the smallest built problem that fits (building one costs
-        more than a solve), so a ladder of sizes, each ``ratio`` × the next,
-        bounds the padding. Returns the seconds spent; call it before flight.
+        Building one costs far more than a solve, so the companion does this
+        before flight (the first plan is known by then).
         """
         t0 = time.perf_counter()
-        n = intervals_for(plan.trajectory.duration_s, self.mission, self.coarse)
-        while n >= 4:
-            self.problem(self.coarse, n)
-            n = int(n / ratio)
+        for size in ladder_sizes(intervals_for(plan.trajectory.duration_s, self.mission, self.coarse)):
+            self.problem(self.coarse, size)
         return time.perf_counter() - t0
 
     def _subproblem(self, req: PlanRequest, prob: ConvexSubproblem, active: int, ref: np.ndarray) -> Subproblem:
@@ -329,7 +331,7 @@ class CfcScaPlanner:
         t_start = time.perf_counter()
         cfg = self.coarse
         dt = self.mission.planner.slot_s
-        path = correct(initial_path(req), req)
+        path = self.initial(req)
         paper_slots = path.slots
         stats: dict = {"iterations": 0, "probes": []}
         n_hi = intervals_for(paper_slots * dt, self.mission, cfg)
@@ -385,7 +387,7 @@ class CfcScaPlanner:
         elapsed = req.t0_s - previous.t0_s
         remaining_s = previous.trajectory.duration_s - elapsed
         active = max(1, intervals_for(max(remaining_s, 0.0), self.mission, cfg))
-        prob = self.problem(cfg, active, reuse_any=True)
+        prob = self.problem(cfg, active)
         t_prev = elapsed + prob.point_times_s()
         ref = np.array([previous.trajectory.sample(t).position_m for t in t_prev])
         ref[prob.point_times_s() > active * prob.h_s + 1e-9] = np.asarray(self.mission.uav.end_m)
@@ -406,6 +408,11 @@ class CfcScaPlanner:
         if cold.usable:
             return replace(cold, solve_time_s=time.perf_counter() - t_start)
         return fallback(previous, req, time.perf_counter() - t_start, cold.detail)
+
+
+def cfc_initial_path(req: PlanRequest) -> InitialPath:
+    """Algorithm 1 then Algorithm 2: the corridor path, corrected for obstacles."""
+    return correct(initial_path(req), req)
 
 
 def warp(path_m: np.ndarray, dt_s: float, duration_s: float, speed_m_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -458,7 +465,7 @@ def fallback(previous: Plan, req: PlanRequest, solve_time_s: float, why: str) ->
     )
 
 
-PLANNERS = ("cfc-sca", "cfc-sca-fast")
+PLANNERS = ("cfc-sca", "cfc-sca-fast", "astar-sca", "dwa", "oracle")
 
 #: The coarse grid: 1 s intervals checked at ends and midpoints. Margins cover
 #: what can happen between check points: speed a·h/16, chord sagitta, the
@@ -483,6 +490,16 @@ def make_planner(name: str, mission: Mission) -> Planner:
         return CfcScaPlanner(mission, name, FAST_GRID, PAPER_GRID)
     if name == "cfc-sca-fast":
         return CfcScaPlanner(mission, name, FAST_GRID)
+    if name == "oracle":  # cfc-sca-fast, given the true motion of every node and jammer by its caller
+        return CfcScaPlanner(mission, name, FAST_GRID, wants_truth=True)
+    if name == "astar-sca":
+        from companion.astar import astar_initial_path
+
+        return CfcScaPlanner(mission, name, FAST_GRID, initial=astar_initial_path)
+    if name == "dwa":
+        from companion.dwa import DwaPlanner
+
+        return DwaPlanner(mission, name)
     raise PlannerError(f"unknown planner {name!r} (expected one of {', '.join(PLANNERS)})")
 
 

@@ -472,3 +472,55 @@ class ConvexSubproblem:
 
 def intervals_for(duration_s: float, mission: Mission, config: ScaConfig) -> int:
     return max(1, math.ceil(duration_s / (config.interval_slots * mission.planner.slot_s) - 1e-9))
+
+
+#: Built subproblems, shared by every planner of the process: a size comes from a
+#: fixed geometric ladder, so which problem serves a horizon does not depend on
+#: what was planned before (runs stay independent of their order).
+LADDER_BASE, LADDER_RATIO = 6, 1.35
+_BUILT: dict[tuple, ConvexSubproblem] = {}
+
+
+def ladder_size(intervals: int) -> int:
+    """The smallest ladder size ≥ ``intervals``."""
+    size, k = LADDER_BASE, 0
+    while size < intervals:
+        k += 1
+        size = math.ceil(LADDER_BASE * LADDER_RATIO**k)
+    return size
+
+
+def ladder_sizes(up_to: int) -> list[int]:
+    """Every ladder size up to the one serving ``up_to`` intervals."""
+    out, k = [], 0
+    while True:
+        size = math.ceil(LADDER_BASE * LADDER_RATIO**k)
+        out.append(size)
+        if size >= up_to:
+            return out
+        k += 1
+
+
+def subproblem(mission: Mission, intervals: int, config: ScaConfig) -> ConvexSubproblem:
+    """The built subproblem of the ladder size for ``intervals`` (built once per process).
+
+    Keyed by what the build depends on: limits, radio, planner settings,
+    obstacles, the numbers of nodes and jammers, the grid — not positions,
+    powers or motion, which are parameters.
+    """
+    size = ladder_size(intervals)
+    key = (
+        mission.uav,
+        mission.radio,
+        mission.planner,
+        mission.obstacles,
+        len(mission.nodes),
+        len(mission.jammers),
+        config,
+        size,
+    )
+    if key not in _BUILT:
+        prob = ConvexSubproblem(mission, size, config)
+        log.debug("built a subproblem of %d × %d slots in %.3f s", size, config.interval_slots, prob.build_time_s)
+        _BUILT[key] = prob
+    return _BUILT[key]

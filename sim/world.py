@@ -65,6 +65,10 @@ class World:
         self.mission = mission
         self._nodes, self._jammers = truth_models(mission)
 
+    def models(self) -> tuple[list, list]:
+        """The truth motion models (what the oracle planner is given)."""
+        return self._nodes, self._jammers
+
     def node_positions_m(self, t_s: float) -> np.ndarray:
         """(N, 3) m ENU at mission time t."""
         return np.array([m.position_m(np.array([t_s]))[0] for m in self._nodes])

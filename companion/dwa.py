@@ -1,0 +1,212 @@
+"""The Dynamic Window Approach baseline (paper §4.1), as planner ``dwa``.
+
+Every control period the planner samples target accelerations in the dynamic
+window (what a bounded jerk reaches in one period, within |a| ≤ a_max), rolls
+each candidate out over a short horizon (the jerk for one period, then the
+acceleration held), discards candidates that break the speed, altitude,
+geofence or obstacle limits, and scores the rest with the paper's two-stage
+heuristic: before the data is collected
+
+    g = θ1 Σ r̂ − θ2 Σ |u|² − θ3 Σ |v − v_des|² − θ4 |w_H − w_node|
+
+(r̂ the expected rate over r_min where it clears the threshold, v_des the
+velocity that brings the UAV to the target and stops it there), after it the
+same without the rate term and with the end as the target. The planner rolls
+its own decisions out to the end with the predicted world, so a ``dwa`` plan is
+a full trajectory like the others; near the end a least-norm jerk sequence
+brings it exactly to rest at end_m.
+
+Weights: θ1 = 2 (collect where the rate is high), θ2 = 0.02 (jerk effort,
+normalised by the window), θ3 = 1 (follow the stopping-velocity field, the
+term that makes DWA converge), θ4 = 0.5 (progress at the horizon's end,
+normalised by the distance at the start of the period). They were tuned by
+hand on the reference mission for completion first, then time.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion import radio
+from companion.corridor import collection_altitude_m, visit_order
+from companion.kinematics import KinematicState, rest_to_rest_time_s, rollout, transition
+from companion.mission import Mission
+from companion.obstacles import clearance_m
+from companion.plan import Plan, expected_bits
+from companion.sca import SolveStatus
+from companion.scene import PlanRequest
+
+
+@dataclass(frozen=True)
+class DwaConfig:
+    control_period_s: float = 0.5
+    horizon_s: float = 3.0
+    max_jerk_m_s3: float = 20.0
+    samples_xy: int = 7
+    samples_z: int = 3
+    rate_weight: float = 2.0
+    control_weight: float = 0.02
+    velocity_weight: float = 1.0
+    progress_weight: float = 0.5
+    stop_accel_fraction: float = 0.6
+    clearance_margin_m: float = 1.0
+    dock_distance_m: float = 3.0
+    dock_slots: int = 30
+    max_duration_s: float = 400.0
+
+
+def window(accel: np.ndarray, cfg: DwaConfig, max_accel: float) -> np.ndarray:
+    """Target accelerations (C, 3) reachable in one period with |a| ≤ a_max."""
+    reach = cfg.max_jerk_m_s3 * cfg.control_period_s
+    gx = np.linspace(-reach, reach, cfg.samples_xy)
+    gz = np.linspace(-reach, reach, cfg.samples_z)
+    cand = accel + np.stack(np.meshgrid(gx, gx, gz, indexing="ij"), axis=-1).reshape(-1, 3)
+    norm = np.linalg.norm(cand, axis=1)
+    scale = np.minimum(1.0, max_accel / np.maximum(norm, 1e-9))
+    return np.unique(np.round(cand * scale[:, None], 9), axis=0)
+
+
+def dock(state: KinematicState, end_m: np.ndarray, slots: int, dt: float) -> np.ndarray:
+    """Least-norm piecewise-constant jerks (slots, 3) from ``state`` to rest at ``end_m``."""
+    a_mat, b_vec = transition(dt)
+    powers = [np.eye(3)]
+    for _ in range(slots):
+        powers.append(a_mat @ powers[-1])
+    g = np.stack([powers[slots - 1 - k] @ b_vec for k in range(slots)], axis=1)  # (3, slots)
+    out = np.zeros((slots, 3))
+    for axis in range(3):
+        x0 = np.array([state.position_m[axis], state.velocity_m_s[axis], state.acceleration_m_s2[axis]])
+        target = np.array([end_m[axis], 0.0, 0.0]) - powers[slots] @ x0
+        out[:, axis] = g.T @ np.linalg.solve(g @ g.T, target)
+    return out
+
+
+class DwaPlanner:
+    """DWA rolled out to the end under the predicted world (see module doc)."""
+
+    def __init__(self, mission: Mission, name: str = "dwa", config: DwaConfig | None = None) -> None:
+        self.name = name
+        self.mission = mission
+        self.cfg = config or DwaConfig()
+
+    def _rollouts(self, s: KinematicState, targets: np.ndarray, dt: float, steps: int) -> tuple:
+        """Positions and velocities (C, H, 3) of every candidate over the horizon, and its jerks (C, 3)."""
+        cfg = self.cfg
+        period = cfg.control_period_s
+        jerk = (targets - s.acceleration_m_s2) / period
+        t = dt * np.arange(1, steps + 1)
+        tj = np.minimum(t, period)[None, :, None]
+        tc = np.maximum(t - period, 0.0)[None, :, None]
+        p0, v0, a0 = s.position_m, s.velocity_m_s, s.acceleration_m_s2
+        j = jerk[:, None, :]
+        p_j = p0 + v0 * tj + a0 * tj**2 / 2 + j * tj**3 / 6
+        v_j = v0 + a0 * tj + j * tj**2 / 2
+        a_end = targets[:, None, :]
+        pos = p_j + v_j * tc + a_end * tc**2 / 2
+        vel = v_j + a_end * tc
+        return pos, vel, jerk
+
+    def plan(self, req: PlanRequest) -> Plan:
+        t_start = time.perf_counter()
+        m, cfg = self.mission, self.cfg
+        u, dt = m.uav, m.planner.slot_s
+        per = max(1, round(cfg.control_period_s / dt))
+        steps = max(per, round(cfg.horizon_s / dt))
+        end = np.asarray(u.end_m, dtype=float)
+        remaining = np.maximum(req.remaining_bits.astype(float), 0.0)
+        z_c = collection_altitude_m(req)
+        state = req.start
+        jerks: list[np.ndarray] = []
+        t = req.t0_s
+        ch = req.channel
+        pending = [i for i in range(len(m.nodes)) if remaining[i] > 0]
+        now_nodes = req.node_positions_m(np.array([t]))[0]
+        order = [pending[i] for i in visit_order(state.position_m, now_nodes[pending], end)] if pending else []
+        status, detail = SolveStatus.FEASIBLE, ""
+        (x0, y0), (x1, y1) = u.geofence_m
+        while True:
+            left = [i for i in order if remaining[i] > 0]
+            if left:
+                target = req.node_positions_m(np.array([t]))[0, left[0]].copy()
+                target[2] = z_c
+            else:
+                target = end
+            d = float(np.linalg.norm(target - state.position_m))
+            if not left and d < cfg.dock_distance_m and np.linalg.norm(state.velocity_m_s) < 1.5:
+                jerks.extend(dock(state, end, cfg.dock_slots, dt))
+                break
+            if (t - req.t0_s) > cfg.max_duration_s:
+                status, detail = SolveStatus.FAILED, f"no arrival within {cfg.max_duration_s:.0f} s"
+                break
+            cands = window(state.acceleration_m_s2, cfg, u.max_accel_m_s2)
+            pos, vel, jerk = self._rollouts(state, cands, dt, steps)
+            flat = pos.reshape(-1, 3)
+            speed = np.linalg.norm(vel, axis=2)
+            ok = speed.max(axis=1) <= u.max_speed_m_s
+            ok &= (pos[:, :, 2].min(axis=1) >= u.min_alt_m) & (pos[:, :, 2].max(axis=1) <= u.max_alt_m)
+            ok &= (pos[:, :, 0].min(axis=1) >= x0) & (pos[:, :, 0].max(axis=1) <= x1)
+            ok &= (pos[:, :, 1].min(axis=1) >= y0) & (pos[:, :, 1].max(axis=1) <= y1)
+            if m.obstacles:
+                clear = clearance_m(flat, m.obstacles, m.planner.safe_distance_m).reshape(pos.shape[:2])
+                ok &= clear.min(axis=1) >= cfg.clearance_margin_m
+            else:
+                clear = np.full(pos.shape[:2], np.inf)
+            # the velocity field that brings the UAV to the target and stops it there
+            to = target - pos
+            dist = np.linalg.norm(to, axis=2, keepdims=True)
+            mag = np.minimum(u.max_speed_m_s, np.sqrt(2 * cfg.stop_accel_fraction * u.max_accel_m_s2 * dist))
+            v_des = to / np.maximum(dist, 1e-6) * np.minimum(mag, 1.0 * dist)
+            score = -cfg.velocity_weight * np.mean(np.sum((vel - v_des) ** 2, axis=2), axis=1) / u.max_speed_m_s**2
+            score -= cfg.control_weight * np.sum(jerk**2, axis=1) / cfg.max_jerk_m_s3**2
+            score -= cfg.progress_weight * dist[:, -1, 0] / max(d, 1.0)
+            if left:
+                times = t + dt * np.arange(1, steps + 1)
+                tt = np.tile(times, len(cands))
+                i = left[0]
+                node = req.node_positions_m(tt)[:, i, :]
+                jam = req.jammer_positions_m(tt)
+                r = radio.expected_rate_bps(ch, flat, node, req.node_power_w[i], jam, req.jammer_power_w)
+                r = np.where(r >= ch.min_rate_bps, r / ch.min_rate_bps, 0.0).reshape(pos.shape[:2])
+                score += cfg.rate_weight * np.mean(r, axis=1) / 10.0
+            if ok.any():
+                best = int(np.argmax(np.where(ok, score, -np.inf)))
+            else:  # nothing is safe over the whole horizon: the candidate that stays clearest longest
+                margin = np.minimum(clear.min(axis=1), u.max_speed_m_s - speed.max(axis=1))
+                best = int(np.argmax(margin))
+            seg = np.tile(jerk[best], (per, 1))
+            traj = rollout(state, seg, dt)
+            if left:
+                tt = t + dt * np.arange(1, per + 1)
+                for i in left:
+                    node = req.node_positions_m(tt)[:, i, :]
+                    jam = req.jammer_positions_m(tt)
+                    r = radio.expected_rate_bps(
+                        ch, traj.position_m[1:], node, req.node_power_w[i], jam, req.jammer_power_w
+                    )
+                    remaining[i] = max(0.0, remaining[i] - float(np.sum(radio.counted_bits(ch, r))))
+            jerks.extend(seg)
+            state = traj.state(per)
+            t += per * dt
+        traj = rollout(req.start, np.array(jerks), dt)
+        bits = expected_bits(req, traj)
+        d = float(np.linalg.norm(np.asarray(u.end_m) - req.start.position_m))
+        return Plan(
+            planner=self.name,
+            status=status,
+            trajectory=traj,
+            t0_s=req.t0_s,
+            expected_bits=bits,
+            required_bits=np.maximum(req.remaining_bits, 0.0),
+            initial_path_m=traj.position_m[:: max(1, per)],
+            iterations=len(jerks) // per,
+            solve_time_s=time.perf_counter() - t_start,
+            lower_bound_s=rest_to_rest_time_s(d, u.max_speed_m_s, u.max_accel_m_s2),
+            paper_slots=traj.slots,
+            detail=detail,
+        )
+
+    def replan(self, req: PlanRequest, previous: Plan) -> Plan:
+        return self.plan(req)
