@@ -150,7 +150,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     unknown = [p for p in planners if p not in PLANNERS]
     if unknown:
         raise PlannerError(f"unknown planner {unknown[0]!r} (expected one of {', '.join(PLANNERS)})")
-    return report.run(args.mission, planners, powers, args.seeds, Path(args.out))
+    command = "corridor " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["eval"] else "corridor eval"
+    docs = Path(args.docs) if args.docs else None
+    return report.run(args.mission, planners, powers, args.seeds, Path(args.out), docs, command)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -218,6 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--node-power-mw", default=None, help="comma-separated, e.g. 100,200,500 (default: the file's)")
     e.add_argument("--seeds", type=int, default=1)
     e.add_argument("--out", default="runs/eval")
+    e.add_argument("--docs", default=None, help="also write a Markdown report here, figures beside it")
     e.set_defaults(func=cmd_eval)
     return parser
 

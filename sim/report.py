@@ -22,12 +22,18 @@ from companion.scene import PlanRequest
 from sim.evaluate import Run, fly
 from sim.world import World
 
-COLORS = {"cfc-sca": "tab:red", "cfc-sca-fast": "tab:red", "astar-sca": "tab:blue", "dwa": "tab:green",
-          "oracle": "tab:purple"}  # fmt: skip
+COLORS = {
+    "cfc-sca": "tab:red",
+    "cfc-sca-fast": "tab:red",
+    "astar-sca": "tab:blue",
+    "dwa": "tab:green",
+    "oracle": "tab:purple",
+}
 
 
-def evaluate(mission: Mission, planners: list[str], powers: list[float] | None, seeds: int,
-             progress: bool = True) -> list[Run]:  # fmt: skip
+def evaluate(
+    mission: Mission, planners: list[str], powers: list[float] | None, seeds: int, progress: bool = True
+) -> list[Run]:
     combos = [(p, w, s) for w in (powers or [None]) for p in planners for s in range(seeds)]
     runs = []
     t0 = time.perf_counter()
@@ -78,8 +84,18 @@ def _row(r: Run) -> list[str]:
 
 def table(runs: list[Run]) -> str:
     """A Markdown table: one row per run."""
-    head = ["planner", "node power", "seed", "completed", "mission time", "ratio to bound", "energy",
-            "data delivered", "min clearance", "replan p95"]  # fmt: skip
+    head = [
+        "planner",
+        "node power",
+        "seed",
+        "completed",
+        "mission time",
+        "ratio to bound",
+        "energy",
+        "data delivered",
+        "min clearance",
+        "replan p95",
+    ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(_row(r)) + " |" for r in runs]
     return "\n".join(lines)
@@ -120,10 +136,17 @@ def figures(mission: Mission, runs: list[Run], out: Path) -> list[Path]:
     def per_node(r: Run, col: Any) -> list:
         return [(f" {n.id}" if multi else "", col(r, i)) for i, n in enumerate(mission.nodes)]
 
-    panel("fig5_remaining_data", "remaining data (kbit)",
-          lambda r: per_node(r, lambda r, i: (mission.nodes[i].data_bits - r.series["bits"][:, i]) / 1e3))  # fmt: skip
-    panel("fig6_rate", "instantaneous rate (kbit/s)", lambda r: per_node(r, lambda r, i: r.series["rate"][:, i] / 1e3),
-          threshold=mission.radio.min_rate_bps / 1e3)  # fmt: skip
+    panel(
+        "fig5_remaining_data",
+        "remaining data (kbit)",
+        lambda r: per_node(r, lambda r, i: (mission.nodes[i].data_bits - r.series["bits"][:, i]) / 1e3),
+    )
+    panel(
+        "fig6_rate",
+        "instantaneous rate (kbit/s)",
+        lambda r: per_node(r, lambda r, i: r.series["rate"][:, i] / 1e3),
+        threshold=mission.radio.min_rate_bps / 1e3,
+    )
 
     def energy(r: Run) -> list:
         a = np.linalg.norm(np.diff(r.series["v"], axis=0), axis=1)
@@ -146,12 +169,20 @@ def _paths_figure(mission: Mission, runs: list[Run], powers: list[float], out: P
         m = mission.with_node_power(power)
         for ob in m.obstacles:
             ax.add_patch(plt.Circle(ob.center_m, ob.radius_m, color="gray", alpha=0.5))
-            ax.add_patch(plt.Circle(ob.center_m, ob.radius_m + m.planner.safe_distance_m, color="gray", fill=False,
-                                    ls="--", alpha=0.5))  # fmt: skip
+            ax.add_patch(
+                plt.Circle(
+                    ob.center_m, ob.radius_m + m.planner.safe_distance_m, color="gray", fill=False, ls="--", alpha=0.5
+                )
+            )
             th = np.linspace(0, 2 * np.pi, 30)
             for z in (0.0, ob.height_m):
-                ax3.plot(ob.center_m[0] + ob.radius_m * np.cos(th), ob.center_m[1] + ob.radius_m * np.sin(th), z,
-                         color="gray", lw=0.8)  # fmt: skip
+                ax3.plot(
+                    ob.center_m[0] + ob.radius_m * np.cos(th),
+                    ob.center_m[1] + ob.radius_m * np.sin(th),
+                    z,
+                    color="gray",
+                    lw=0.8,
+                )
         nodes = np.array([world.node_positions_m(t) for t in t_grid])
         jams = np.array([world.jammer_positions_m(t) for t in t_grid])
         for i in range(nodes.shape[1]):
@@ -184,7 +215,15 @@ def _paths_figure(mission: Mission, runs: list[Run], powers: list[float], out: P
     return path
 
 
-def run(mission_path: str, planners: list[str], powers: list[float] | None, seeds: int, out: Path) -> int:
+def run(
+    mission_path: str,
+    planners: list[str],
+    powers: list[float] | None,
+    seeds: int,
+    out: Path,
+    docs: Path | None = None,
+    command: str = "corridor eval",
+) -> int:
     mission = Mission.from_file(mission_path)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -193,7 +232,77 @@ def run(mission_path: str, planners: list[str], powers: list[float] | None, seed
     (out / "results.json").write_text(json.dumps(results_json(mission, runs), indent=1) + "\n")
     figs = figures(mission, runs, out)
     flown = sum(r.summary.get("mission_time_s") or 0.0 for r in runs)
+    if docs is not None:
+        write_docs(mission, runs, figs, docs, command)
     print(table(runs))
-    print(f"\n{len(runs)} runs in {wall:.1f} s of wall time for {flown:.1f} s of flight "
-          f"({flown / wall:.1f}× real time); wrote {out / 'results.json'} and {len(figs)} figures")  # fmt: skip
+    print(
+        f"\n{len(runs)} runs in {wall:.1f} s of wall time for {flown:.1f} s of flight "
+        f"({flown / wall:.1f}× real time); wrote {out / 'results.json'} and {len(figs)} figures"
+    )
     return 0 if all(r.summary["completed"] for r in runs) else 1
+
+
+#: What the paper reports (§4.2, read off Figs. 5 and 8): mission time per planner and node power.
+PAPER_TIMES_S = {
+    100.0: {"cfc-sca": 50.0, "dwa": 50.0, "astar-sca": 200.0},
+    200.0: {"cfc-sca": 60.0, "dwa": 60.0, "astar-sca": 60.0},
+    500.0: {"cfc-sca": 50.0, "dwa": 50.0, "astar-sca": 50.0},
+}
+
+
+def write_docs(mission: Mission, runs: list[Run], figs: list[Path], md_path: Path, command: str) -> None:
+    """docs/results.md: the table, the figures, and the comparison with the paper."""
+    md_path.parent.mkdir(parents=True, exist_ok=True)
+    fig_dir = md_path.parent / "figures" / mission.name
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    rel = []
+    for f in figs:
+        target = fig_dir / f.name
+        target.write_bytes(f.read_bytes())
+        rel.append(target.relative_to(md_path.parent))
+    by = {(r.planner, r.node_power_mw): r for r in runs if r.seed == min(x.seed for x in runs)}
+    planners = list(dict.fromkeys(r.planner for r in runs))
+    powers = sorted({r.node_power_mw for r in runs})
+    lines = [
+        f"# Results: {mission.name} mission",
+        "",
+        f"Generated by `{command}`.",
+        "",
+        "Every run flies the companion's loop (tracking from noisy reports, replanning every "
+        f"{mission.planner.replan_period_s:g} s, hand-over, safety gate) against the simulator's physics, "
+        "world and fading radio on a virtual clock; `oracle` is given the true motion. "
+        "Data delivered is the simulator's radio count; clearance is the margin beyond "
+        "radius + safe distance (negative = incursion).",
+        "",
+        table(runs),
+        "",
+    ]
+    if mission.name == "reference":
+        lines += [
+            "## Against the paper",
+            "",
+            "| node power | planner | paper (≈, Fig. 5) | here | here / lower bound |",
+            "|---|---|---|---|---|",
+        ]
+        for power in powers:
+            for planner in planners:
+                r = by.get((planner, power))
+                paper = PAPER_TIMES_S.get(power, {}).get("cfc-sca" if planner.startswith("cfc") else planner)
+                mt = r.summary.get("mission_time_s") if r else None
+                paper_s = f"{paper:.0f} s" if paper else "—"
+                here = f"{mt:.1f} s" if mt else "failed"
+                ratio = f"{mt / r.summary['lower_bound_s']:.2f}" if mt and r else "—"
+                lines.append(f"| {power:g} mW | {planner} | {paper_s} | {here} | {ratio} |")
+        lines.append("")
+        energy = {
+            p: np.mean([by[(p, w)].summary.get("energy") or np.nan for w in powers if (p, w) in by]) for p in planners
+        }
+        most = max(energy, key=lambda p: energy[p])
+        lines += [
+            f"Most energy (mean ∫|a|dt over the powers): **{most}** "
+            f"({', '.join(f'{p} {e:.0f}' for p, e in energy.items())}); the paper finds DWA the most.",
+            "",
+        ]
+    for path in rel:
+        lines += [f"![{path.stem}]({path.as_posix()})", ""]
+    md_path.write_text("\n".join(lines) + "\n")
