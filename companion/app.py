@@ -38,6 +38,9 @@ class Sink:
         self._last_vel: tuple[float, np.ndarray] | None = None
         self._speed = 0.0
         self._altitude = math.nan
+        self._mode: tuple[int, int] | None = None
+        self._rejected_logged = 0
+        self._statustexts_seen = 0
 
     def _time(self, now: float) -> None:
         self.rec.time(now - self.epoch_s, now)
@@ -86,6 +89,21 @@ class Sink:
             )
         rejected = self.ingest.counters.rejected_total
         self.rec.scalar("rejected_reports", rejected)
+        if rejected > self._rejected_logged:
+            kinds = ", ".join(f"{k} {v}" for k, v in sorted(self.ingest.counters.rejected.items()))
+            self.rec.event(f"rejected {rejected - self._rejected_logged} reports (so far: {kinds})", "WARN")
+            self._rejected_logged = rejected
+        t = loop.link.telemetry
+        mode = (t.px4_main, t.px4_sub)
+        if mode != self._mode and t.heartbeat_s > 0:
+            self.rec.event(
+                f"autopilot mode {mode[0]}.{mode[1]}{' (offboard)' if t.in_offboard else ''}, "
+                f"{'armed' if t.armed else 'disarmed'}"
+            )
+            self._mode = mode
+        for text in t.statustexts[self._statustexts_seen :]:
+            self.rec.event(f"autopilot: {text}", "WARN" if "ailsafe" in text else "INFO")
+        self._statustexts_seen = len(t.statustexts)
 
     def _plan(self, plan: Any, req: Any) -> None:
         traj = plan.trajectory
@@ -169,6 +187,7 @@ def run(
             inbox.drain,
             sink,
             LoopConfig(time_limit_s=time_limit_s, link_wait_s=link_wait_s),
+            truth_epoch_s=epoch,
         )
         reason = loop.run(stop)
         summary = {"mission": mission.name, "planner": planner_name, **loop.summary()}

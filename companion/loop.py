@@ -26,6 +26,7 @@ from companion.ingest import Ingest
 from companion.kinematics import KinematicState
 from companion.link import VehicleLink
 from companion.mission import Mission
+from companion.motion import TimeShifted, truth_models
 from companion.plan import Plan
 from companion.planners import Planner
 from companion.safety import violations
@@ -145,11 +146,17 @@ class FlightLoop:
         sink: Sink,
         config: LoopConfig = LoopConfig(),
         clock: Any = time.time,
+        truth_epoch_s: float | None = None,
     ) -> None:
         self.mission, self.link, self.ingest, self.drain, self.sink = mission, link, ingest, drain, sink
         self.cfg = config
         self.clock = clock
         self.worker = PlannerWorker(planner)
+        self.truth = None
+        if getattr(planner, "wants_truth", False):
+            nodes, jammers = truth_models(mission)
+            epoch = truth_epoch_s if truth_epoch_s is not None else clock()
+            self.truth = (tuple(TimeShifted(m, epoch) for m in nodes), tuple(TimeShifted(m, epoch) for m in jammers))
         self.phase = Phase.WAIT_LINK
         self.exit: ExitReason | None = None
         self.plan: Plan | None = None
@@ -186,7 +193,10 @@ class FlightLoop:
         return now - self.stats.mission_start_s if self.stats.mission_start_s is not None else 0.0
 
     def _request(self, start: KinematicState, t0: float) -> PlanRequest:
-        nodes, jammers = self.ingest.models()
+        if self.truth is not None:  # the oracle planner: the mission's true motion, on this clock
+            nodes, jammers = self.truth
+        else:
+            nodes, jammers = self.ingest.models()
         return PlanRequest(self.mission, start, t0, nodes, jammers, self.ingest.remaining_bits())
 
     def _safe(self, plan: Plan) -> list[str]:

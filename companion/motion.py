@@ -107,6 +107,16 @@ class RandomWalk:
         return np.stack([np.interp(t, grid, self._path[:, i]) for i in range(3)], axis=1)
 
 
+class TimeShifted:
+    """A model queried on another clock: position at t is the model's at t − offset."""
+
+    def __init__(self, model: MotionModel, offset_s: float) -> None:
+        self.model, self.offset_s = model, float(offset_s)
+
+    def position_m(self, t_s: np.ndarray) -> np.ndarray:
+        return self.model.position_m(np.atleast_1d(np.asarray(t_s, dtype=float)) - self.offset_s)
+
+
 def from_mission(position_m: tuple[float, ...], motion: Motion, rng: np.random.Generator) -> MotionModel:
     """The ground-truth model of a mission entity."""
     if motion.kind is MotionKind.STATIC:

@@ -328,6 +328,9 @@ class CfcScaPlanner:
 
     # ------------------------------------------------------------------- API
     def plan(self, req: PlanRequest) -> Plan:
+        return self._plan(req, refine=True)
+
+    def _plan(self, req: PlanRequest, refine: bool) -> Plan:
         t_start = time.perf_counter()
         cfg = self.coarse
         dt = self.mission.planner.slot_s
@@ -346,7 +349,7 @@ class CfcScaPlanner:
         stats["iterations"] += polish.iterations
         if polish.feasible:
             best = polish
-        if self.fine is not None:
+        if self.fine is not None and refine:
             best = self._refine(req, best, best_n * cfg.interval_slots, cfg.interval_slots, stats)
         status = SolveStatus.OPTIMAL if best.converged else SolveStatus.FEASIBLE
         return self._result(req, best, status, t_start, stats, path.position_m, paper_slots, "")
@@ -404,7 +407,7 @@ class CfcScaPlanner:
                 req, att, SolveStatus.FEASIBLE, t_start, stats, previous.initial_path_m, previous.paper_slots, "warm"
             )
         log.info("%s: warm replan not verified (%s); planning cold", self.name, att.reason)
-        cold = self.plan(req)
+        cold = self._plan(req, refine=False)  # in flight: the coarse search only, the fine grid is too slow
         if cold.usable:
             return replace(cold, solve_time_s=time.perf_counter() - t_start)
         return fallback(previous, req, time.perf_counter() - t_start, cold.detail)
@@ -490,8 +493,8 @@ def make_planner(name: str, mission: Mission) -> Planner:
         return CfcScaPlanner(mission, name, FAST_GRID, PAPER_GRID)
     if name == "cfc-sca-fast":
         return CfcScaPlanner(mission, name, FAST_GRID)
-    if name == "oracle":  # cfc-sca-fast, given the true motion of every node and jammer by its caller
-        return CfcScaPlanner(mission, name, FAST_GRID, wants_truth=True)
+    if name == "oracle":  # cfc-sca, given the true motion of every node and jammer by its caller
+        return CfcScaPlanner(mission, name, FAST_GRID, PAPER_GRID, wants_truth=True)
     if name == "astar-sca":
         from companion.astar import astar_initial_path
 
