@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 
 from companion import bus
+from companion.metrics import flight_metrics
 from companion.mission import Mission
-from companion.obstacles import clearance_m
 from companion.plan import lower_bound_s
 
 log = logging.getLogger(__name__)
@@ -71,24 +71,11 @@ def summarize(mission: Mission, truth: list[dict], companion: dict) -> dict[str,
     if truth:
         last = truth[-1]["bits"]
         out["bits_collected"] = {n.id: float(b) for n, b in zip(mission.nodes, last, strict=True)}
-        pos = np.array([r["position_m"] for r in truth])
-        out["min_obstacle_clearance_m"] = (
-            float(clearance_m(pos, mission.obstacles, mission.planner.safe_distance_m).min())
-            if mission.obstacles
-            else None
-        )
-    if len(rows) > 2:
+        whole_flight = np.array([r["position_m"] for r in truth])
         t = np.array([r["t_s"] for r in rows])
-        p = np.array([r["position_m"] for r in rows])
-        v = np.array([r["velocity_m_s"] for r in rows])
-        a = np.diff(v, axis=0) / np.diff(t)[:, None]
-        out["max_speed_m_s"] = float(np.linalg.norm(v, axis=1).max())
-        out["max_accel_m_s2"] = float(np.linalg.norm(a, axis=1).max())
-        out["altitude_range_m"] = [float(p[:, 2].min()), float(p[:, 2].max())]
-        out["energy"] = float(np.sum(np.linalg.norm(a, axis=1) * np.diff(t)))
-        (x0, y0), (x1, y1) = mission.uav.geofence_m
-        out["geofence_ok"] = bool(np.all((p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1)))
-        out["end_error_m"] = float(np.linalg.norm(p[-1] - np.asarray(mission.uav.end_m)))
+        p = np.array([r["position_m"] for r in rows]).reshape(-1, 3)
+        v = np.array([r["velocity_m_s"] for r in rows]).reshape(-1, 3)
+        out.update(flight_metrics(mission, t, p, v, clearance_position_m=whole_flight))
     for key in (
         "replans",
         "replan_ms",

@@ -19,7 +19,7 @@ from companion import bus
 from companion.mission import Mission
 from sim.autopilot import Autopilot
 from sim.mavlink_server import Link, MavlinkServer
-from sim.world import RadioEmulator, Sensing, World
+from sim.world import build
 
 log = logging.getLogger(__name__)
 
@@ -47,12 +47,8 @@ class Simulator:
         self.zenoh_endpoint = zenoh_endpoint
         self.dt_s = 1.0 / rate_hz
         self.truth_out = Path(truth_out) if truth_out else None
-        rng = mission.rng()
-        sensing_rng, radio_rng = rng.spawn(2)
         self.autopilot = Autopilot(mission)
-        self.world = World(mission)
-        self.sensing = Sensing(mission, self.world, sensing_rng)
-        self.radio = RadioEmulator(mission, self.world, radio_rng)
+        self.world, self.sensing, self.radio = build(mission)
         self.truth: list[dict[str, Any]] = []
         self.ready = threading.Event()
         self.rerun_out = Path(rerun_out) if rerun_out else None

@@ -19,15 +19,15 @@ import numpy as np
 from companion import bus
 from companion.ingest import Ingest
 from companion.kinematics import KinematicState
+from companion.metrics import flight_metrics
 from companion.mission import Mission
-from companion.obstacles import clearance_m
 from companion.plan import Plan, lower_bound_s
 from companion.planners import make_planner
 from companion.safety import violations
 from companion.scene import PlanRequest
 from sim.autopilot import Autopilot, Mode
 from sim.vehicle import GRAVITY_M_S2, Setpoint, VehicleState
-from sim.world import RadioEmulator, Sensing, World
+from sim.world import build
 
 PHYSICS_HZ = 250.0
 SETPOINT_HZ = 30.0
@@ -51,10 +51,7 @@ def fly(mission: Mission, planner_name: str, seed: int, time_limit_s: float = 30
     """Fly one mission with one planner and one seed on the virtual clock."""
     wall0 = time.perf_counter()
     mission = replace(mission, seed=int(seed))
-    world = World(mission)
-    sensing_rng, radio_rng = mission.rng().spawn(2)
-    sensing = Sensing(mission, world, sensing_rng)
-    radio = RadioEmulator(mission, world, radio_rng)
+    world, sensing, radio = build(mission)
     ingest = Ingest(mission)
     planner = make_planner(planner_name, mission)
     truth_nodes, truth_jammers = world.models()
@@ -150,10 +147,7 @@ def _summary(
     ingest: Ingest,
     rejected_plans: int,
 ) -> dict[str, Any]:
-    t, p, v = s["t"], s["p"], s["v"]
-    a = np.diff(v, axis=0) / np.diff(t)[:, None] if len(t) > 1 else np.zeros((0, 3))
     ms = np.asarray(solve_ms)
-    clear = clearance_m(p, mission.obstacles, mission.planner.safe_distance_m) if mission.obstacles else None
     return {
         "mission": mission.name,
         "planner": planner,
@@ -163,11 +157,7 @@ def _summary(
         "lower_bound_s": lower_bound_s(mission),
         "bits_required": {n.id: n.data_bits for n in mission.nodes},
         "bits_collected": {n.id: float(b) for n, b in zip(mission.nodes, s["bits"][-1], strict=True)},
-        "min_obstacle_clearance_m": float(clear.min()) if clear is not None else None,
-        "max_speed_m_s": float(np.linalg.norm(v, axis=1).max()),
-        "max_accel_m_s2": float(np.linalg.norm(a, axis=1).max()) if len(a) else 0.0,
-        "altitude_range_m": [float(p[:, 2].min()), float(p[:, 2].max())],
-        "energy": float(np.sum(np.linalg.norm(a, axis=1) * np.diff(t))) if len(a) else 0.0,
+        **flight_metrics(mission, s["t"], s["p"], s["v"]),
         "replans": replans,
         "replans_rejected": rejected_plans,
         "replan_ms": {"p50": float(np.percentile(ms, 50)), "p95": float(np.percentile(ms, 95)), "max": float(ms.max())}

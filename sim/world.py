@@ -138,3 +138,14 @@ class RadioEmulator:
                 )
             )
         return out
+
+
+def build(mission: Mission) -> tuple[World, Sensing, RadioEmulator]:
+    """The world, its sensing and the radio, seeded from the mission.
+
+    The simulator process and the evaluator both build them here, so a seed means
+    the same noise and fading draws in SITL and in evaluation.
+    """
+    world = World(mission)
+    sensing_rng, radio_rng = mission.rng().spawn(2)
+    return world, Sensing(mission, world, sensing_rng), RadioEmulator(mission, world, radio_rng)
