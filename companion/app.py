@@ -80,13 +80,11 @@ class Sink:
         for node, remaining in zip(self.mission.nodes, self.ingest.remaining_bits(), strict=True):
             self.rec.scalar(f"remaining_bits/{node.id}", remaining)
             self.rec.scalar(f"rate_bps/{node.id}", self.ingest.rate_bps[node.id])
+        for key, position in self.ingest.last_report_m.items():
+            color = (255, 165, 0) if key.startswith("node") else (220, 20, 60)
+            self.rec.points(f"world/reports/{key}", position, color, radius=4.0)
         for key, track in self.ingest.tracks.items():
-            self.rec.points(
-                f"world/reports/{key}",
-                track.position_m,
-                (255, 165, 0) if key.startswith("node") else (220, 20, 60),
-                radius=4.0,
-            )
+            self.rec.points(f"world/tracks/{key}", track.position_m, (255, 255, 255), radius=2.0)
         rejected = self.ingest.counters.rejected_total
         self.rec.scalar("rejected_reports", rejected)
         if rejected > self._rejected_logged:

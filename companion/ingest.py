@@ -114,6 +114,7 @@ class Ingest:
         self.node_ids = [n.id for n in mission.nodes]
         self.jammer_ids = [j.id for j in mission.jammers]
         self.tracks: dict[str, Track] = {}
+        self.last_report_m: dict[str, np.ndarray] = {}  # the latest accepted raw position per entity
         self.last_stamp: dict[str, float] = {}
         self.bits_received = {n: 0.0 for n in self.node_ids}
         self.rate_bps = {n: 0.0 for n in self.node_ids}
@@ -183,6 +184,7 @@ class Ingest:
         else:
             self.tracks[key] = update(track, position, sigma, stamp, self.tracker)
         self.last_stamp[key] = stamp
+        self.last_report_m[key] = position
         self.counters.accepted += 1
         return True
 

@@ -154,6 +154,7 @@ def check_recordings(out: Path, summary: dict) -> None:
         "/world/initial_path",
         "/world/corridor/n1",
         "/world/reports/node/n1",
+        "/world/tracks/node/n1",
         "/world/predictions/node/n1",
         "/world/predictions/jammer/j1",
         "/series/speed_m_s",
