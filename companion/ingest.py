@@ -31,7 +31,8 @@ STALE_S = 5.0  # a report older than this on arrival is stale
 FUTURE_S = 1.0  # a report stamped further ahead than this is rejected (clock skew)
 MAX_ABS_M = 1e6
 OUTLIER_SIGMA = 10.0  # a report this many σ from its track's prediction is dropped ...
-OUTLIER_RESET = 10  # ... unless this many in a row say the track is lost
+OUTLIER_RESET = 10  # ... unless this many in a row, over OUTLIER_RESET_S, say the track is lost
+OUTLIER_RESET_S = 3.0
 RATE_FACTOR = 4.0  # reports of one entity faster than this × report_rate_hz are dropped
 
 
@@ -120,7 +121,7 @@ class Ingest:
         self.rate_bps = {n: 0.0 for n in self.node_ids}
         self.counters = Counters()
         self.surprises: list[str] = []  # entities whose report left their predicted uncertainty
-        self._outliers: dict[str, int] = {}
+        self._outliers: dict[str, tuple[int, float]] = {}  # streak length and first stamp
         self._min_interval_s = 1.0 / (RATE_FACTOR * mission.sensing.report_rate_hz)
         self._log_interval_s = log_interval_s
         self._last_log: dict[str, float] = {}
@@ -169,16 +170,21 @@ class Ingest:
         track = self.tracks.get(key)
         if track is not None and track.updates >= 3:
             distance = innovation_distance(track, position, sigma, stamp, self.tracker)
-            if distance > OUTLIER_SIGMA and self._outliers.get(key, 0) + 1 < OUTLIER_RESET:
-                self._outliers[key] = self._outliers.get(key, 0) + 1
-                self.reject(Rejection.OUTLIER, f"{key} {distance:.0f} σ from its track", now_s)
-                return False
             if distance > OUTLIER_SIGMA:
-                log.warning("%s: %d reports in a row far from the track; restarting it", key, OUTLIER_RESET)
+                # A streak of outliers restarts the track only when it has lasted OUTLIER_RESET_S
+                # with no consistent report in between: a flood cannot hijack a track that the
+                # real sensor keeps confirming, but a track that is really lost recovers.
+                count, since = self._outliers.get(key, (0, stamp))
+                count += 1
+                self._outliers[key] = (count, since)
+                if count < OUTLIER_RESET or stamp - since < OUTLIER_RESET_S:
+                    self.reject(Rejection.OUTLIER, f"{key} {distance:.0f} σ from its track", now_s)
+                    return False
+                log.warning("%s: reports far from the track for %.0f s; restarting it", key, stamp - since)
                 track = None
             elif distance > 4.0:
                 self.surprises.append(key)
-        self._outliers[key] = 0
+        self._outliers.pop(key, None)
         if track is None:
             self.tracks[key] = Track.start(position, stamp, position_sigma_m=max(sigma, 0.5))
         else:

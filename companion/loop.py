@@ -17,7 +17,7 @@ import math
 import queue
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -245,11 +245,14 @@ class FlightLoop:
                 if tag == "first":
                     self._pending_first = False
                 continue
-            if now > req.t0_s + 0.05:
+            if tag == "first" and now > req.t0_s + 0.05:
+                # the vehicle hovers at rest at start_m until the first plan: a late one is re-timed
+                self.sink("event", text=f"first plan late by {now - req.t0_s:.2f} s, re-timed", level="WARN")
+                plan = replace(plan, t0_s=now + 0.1)
+                req = replace(req, t0_s=plan.t0_s)
+            elif now > req.t0_s + 0.05:
                 self.stats.replans_late += 1
                 self.sink("event", text=f"{tag} plan late by {now - req.t0_s:.2f} s, dropped", level="WARN")
-                if tag == "first":
-                    self._pending_first = False
                 continue
             if self.plan is None:
                 self.plan = plan
