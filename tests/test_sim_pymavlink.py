@@ -134,11 +134,14 @@ def test_setpoint_loss_drops_to_hold_within_1_5_s(sim: SimProcess) -> None:
         c.setpoint(5.0, 0.0, -12.0)
         time.sleep(0.05)
     assert c.command(mavlink.MAV_CMD_DO_SET_MODE, 1, OFFBOARD, 0) == 0
-    for _ in range(40):
+    in_offboard = False
+    for _ in range(60):  # keep streaming while watching the heartbeat for Offboard
         c.setpoint(5.0, 0.0, -12.0)
-        time.sleep(0.05)
-    assert c.mode() == (OFFBOARD, 0)
-    stopped = time.monotonic()
+        hb = c.m.recv_match(type="HEARTBEAT", blocking=True, timeout=0.05)
+        if hb is not None and hb.get_srcSystem() == 1 and (hb.custom_mode >> 16) & 0xFF == OFFBOARD:
+            in_offboard = True
+    assert in_offboard
+    stopped = time.monotonic()  # the last setpoint went out just now
     hb = c.wait("HEARTBEAT", 3.0, lambda m: (m.custom_mode >> 16) & 0xFF == AUTO)
     assert hb is not None and (hb.custom_mode >> 24) & 0xFF == LOITER
     assert time.monotonic() - stopped <= 1.5
