@@ -56,13 +56,6 @@ class InitialPath:
     def slots(self) -> int:
         return self.position_m.shape[0] - 1
 
-    @property
-    def waypoints_m(self) -> np.ndarray:
-        pts = [self.legs[0].points_m[0]] if self.legs else []
-        for leg in self.legs:
-            pts.extend(leg.points_m[1:])
-        return np.array(pts)
-
 
 def in_corridor(req: PlanRequest, node: int, uav_m: np.ndarray, t_s: np.ndarray | float) -> np.ndarray:
     """Whether positions (K, 3) are in node's corridor at times t (scalar or (K,))."""

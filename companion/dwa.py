@@ -32,10 +32,10 @@ import numpy as np
 
 from companion import radio
 from companion.corridor import collection_altitude_m, visit_order
-from companion.kinematics import KinematicState, rest_to_rest_time_s, rollout, transition
+from companion.kinematics import KinematicState, rollout, transition
 from companion.mission import Mission
 from companion.obstacles import clearance_m
-from companion.plan import Plan, expected_bits
+from companion.plan import Plan, expected_bits, remaining_lower_bound_s
 from companion.sca import SolveStatus
 from companion.scene import PlanRequest
 
@@ -192,7 +192,6 @@ class DwaPlanner:
             t += per * dt
         traj = rollout(req.start, np.array(jerks), dt)
         bits = expected_bits(req, traj)
-        d = float(np.linalg.norm(np.asarray(u.end_m) - req.start.position_m))
         return Plan(
             planner=self.name,
             status=status,
@@ -203,7 +202,7 @@ class DwaPlanner:
             initial_path_m=traj.position_m[:: max(1, per)],
             iterations=len(jerks) // per,
             solve_time_s=time.perf_counter() - t_start,
-            lower_bound_s=rest_to_rest_time_s(d, u.max_speed_m_s, u.max_accel_m_s2),
+            lower_bound_s=remaining_lower_bound_s(req),
             paper_slots=traj.slots,
             detail=detail,
         )

@@ -31,6 +31,13 @@ def expected_bits(req: PlanRequest, traj: Trajectory) -> np.ndarray:
     return out
 
 
+def remaining_lower_bound_s(req: PlanRequest) -> float:
+    """Rest-to-rest straight-line time from the request's start to end_m."""
+    u = req.mission.uav
+    d = float(np.linalg.norm(np.asarray(u.end_m) - req.start.position_m))
+    return rest_to_rest_time_s(d, u.max_speed_m_s, u.max_accel_m_s2)
+
+
 def lower_bound_s(mission: Mission) -> float:
     """Rest-to-rest straight-line time from start_m to end_m (the kinematic bound)."""
     u = mission.uav

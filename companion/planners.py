@@ -23,10 +23,10 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from companion.corridor import InitialPath, initial_path
-from companion.kinematics import Trajectory, rest_to_rest_time_s, rollout
+from companion.kinematics import Trajectory, rollout
 from companion.mission import Mission
 from companion.obstacles import correct
-from companion.plan import Plan, expected_bits
+from companion.plan import Plan, expected_bits, remaining_lower_bound_s
 from companion.safety import violations
 from companion.sca import (
     ConvexSubproblem,
@@ -72,12 +72,6 @@ class _Attempt:
     objective: float
     solution: SubSolution | None
     reason: str
-
-
-def _remaining_lower_bound_s(req: PlanRequest) -> float:
-    u = req.mission.uav
-    d = float(np.linalg.norm(np.asarray(u.end_m) - req.start.position_m))
-    return rest_to_rest_time_s(d, u.max_speed_m_s, u.max_accel_m_s2)
 
 
 class CfcScaPlanner:
@@ -320,7 +314,7 @@ class CfcScaPlanner:
             initial_path_m=path_m,
             iterations=stats["iterations"],
             solve_time_s=time.perf_counter() - t_start,
-            lower_bound_s=_remaining_lower_bound_s(req),
+            lower_bound_s=remaining_lower_bound_s(req),
             paper_slots=paper_slots,
             detail=detail,
             probes=tuple(stats["probes"]),
@@ -338,7 +332,7 @@ class CfcScaPlanner:
         paper_slots = path.slots
         stats: dict = {"iterations": 0, "probes": []}
         n_hi = intervals_for(paper_slots * dt, self.mission, cfg)
-        n_lo = max(0, math.floor(_remaining_lower_bound_s(req) / (cfg.interval_slots * dt)) - 1)
+        n_lo = max(0, math.floor(remaining_lower_bound_s(req) / (cfg.interval_slots * dt)) - 1)
         best, best_n, last = self._search(req, cfg, path.position_m, n_hi, n_lo, stats)
         if best is None:
             log.warning("%s: no feasible plan (%s)", self.name, last.reason)

@@ -483,11 +483,7 @@ _BUILT: dict[tuple, ConvexSubproblem] = {}
 
 def ladder_size(intervals: int) -> int:
     """The smallest ladder size ≥ ``intervals``."""
-    size, k = LADDER_BASE, 0
-    while size < intervals:
-        k += 1
-        size = math.ceil(LADDER_BASE * LADDER_RATIO**k)
-    return size
+    return ladder_sizes(intervals)[-1]
 
 
 def ladder_sizes(up_to: int) -> list[int]:

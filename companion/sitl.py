@@ -31,7 +31,8 @@ from companion.plan import lower_bound_s
 log = logging.getLogger(__name__)
 
 
-def free_port(kind: int) -> int:
+def free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    """A free loopback port (UDP by default) for the processes of one flight."""
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])

@@ -50,7 +50,6 @@ class Simulator:
         self.autopilot = Autopilot(mission)
         self.world, self.sensing, self.radio = build(mission)
         self.truth: list[dict[str, Any]] = []
-        self.ready = threading.Event()
         self.rerun_out = Path(rerun_out) if rerun_out else None
         self.recording_id = recording_id
         self.epoch_s = epoch_s
@@ -85,7 +84,6 @@ class Simulator:
         t0 = time.monotonic()
         sim_t, next_slot, next_report, next_truth, next_log = 0.0, slot_s, 0.0, 0.0, 0.0
         log.info("simulator up: MAVLink %s, Zenoh %s", ", ".join(self.urls), self.zenoh_config or self.zenoh_endpoint)
-        self.ready.set()
         try:
             while not stop.is_set():
                 server.poll(sim_t)

@@ -10,11 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-
-def free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from companion.sitl import free_port
 
 
 def zenoh_peer_config(path: Path, hub_port: int) -> Path:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import socket
 import threading
 import time
 from pathlib import Path
@@ -31,7 +32,7 @@ def static_mission(tmp: Path, rate_hz: float) -> Path:
 
 def test_reports_and_radio_on_zenoh(tmp_path: Path) -> None:
     rate_hz = 5.0
-    port = free_port(__import__("socket").SOCK_STREAM)
+    port = free_port(socket.SOCK_STREAM)
     hub = zenoh.open(bus.config(bus.Role.HUB, endpoint=f"tcp/127.0.0.1:{port}"))
     got: dict[str, list] = {}
     lock = threading.Lock()
