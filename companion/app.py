@@ -13,14 +13,14 @@ from typing import Any
 
 import numpy as np
 
-from companion import bus
-from companion.corridor import boundary_at_altitude
-from companion.ingest import Ingest, ZenohInbox
-from companion.link import VehicleLink
-from companion.loop import ExitReason, FlightLoop, LoopConfig
-from companion.mission import Mission
-from companion.planners import make_planner
-from companion.recording import Recorder
+from companion.flight.ingest import Ingest, ZenohInbox
+from companion.flight.link import VehicleLink
+from companion.flight.loop import ExitReason, FlightLoop, LoopConfig
+from companion.flight.recording import Recorder
+from companion.model import bus
+from companion.model.mission import Mission
+from companion.planning.corridor import boundary_at_altitude
+from companion.planning.planners import make_planner
 
 log = logging.getLogger(__name__)
 

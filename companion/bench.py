@@ -15,11 +15,11 @@ from typing import Any
 
 import numpy as np
 
-from companion.kinematics import Trajectory
-from companion.mission import Mission
-from companion.plan import Plan, expected_bits
-from companion.planners import make_planner
-from companion.scene import PlanRequest
+from companion.model.kinematics import Trajectory
+from companion.model.mission import Mission
+from companion.planning.plan import Plan, expected_bits
+from companion.planning.planners import make_planner
+from companion.planning.scene import PlanRequest
 
 
 def segment(plan: Plan, t_from_s: float, t_to_s: float) -> Trajectory:

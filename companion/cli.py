@@ -20,7 +20,7 @@ EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
 
 def _mission(path: str, power_mw: float | None = None):
-    from companion.mission import Mission
+    from companion.model.mission import Mission
 
     mission = Mission.from_file(path)
     return mission.with_node_power(power_mw) if power_mw is not None else mission
@@ -33,8 +33,8 @@ def _write_json(path: str, data: object) -> None:
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
-    from companion.planners import make_planner
-    from companion.scene import PlanRequest
+    from companion.planning.planners import make_planner
+    from companion.planning.scene import PlanRequest
 
     mission = _mission(args.mission, args.node_power_mw)
     planner = make_planner(args.planner, mission)
@@ -108,7 +108,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 def cmd_companion(args: argparse.Namespace) -> int:
     from companion import app
-    from companion.loop import ExitReason
+    from companion.flight.loop import ExitReason
 
     mission = _mission(args.mission, args.node_power_mw)
     print(f"corridor companion: {mission.name}, autopilot on {args.mavlink}, writing {args.out}", flush=True)
@@ -145,7 +145,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     _mission(args.mission)
     powers = [float(x) for x in args.node_power_mw.split(",")] if args.node_power_mw else None
     planners = [p.strip() for p in args.planners.split(",") if p.strip()]
-    from companion.planners import PLANNERS, PlannerError
+    from companion.planning.planners import PLANNERS, PlannerError
 
     unknown = [p for p in planners if p not in PLANNERS]
     if unknown:
@@ -156,7 +156,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from companion.planners import PLANNERS
+    from companion.planning.planners import PLANNERS
 
     parser = argparse.ArgumentParser(prog="corridor", description="UAV data collection through jammed corridors.")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
@@ -230,8 +230,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     level = [logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)]
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
-    from companion.mission import MissionError
-    from companion.planners import PlannerError
+    from companion.model.mission import MissionError
+    from companion.planning.planners import PlannerError
 
     try:
         return int(args.func(args))

@@ -23,10 +23,10 @@ from typing import Any
 
 import numpy as np
 
-from companion import bus
-from companion.metrics import flight_metrics
-from companion.mission import Mission
-from companion.plan import lower_bound_s
+from companion.flight.metrics import flight_metrics
+from companion.model import bus
+from companion.model.mission import Mission
+from companion.planning.plan import lower_bound_s
 
 log = logging.getLogger(__name__)
 

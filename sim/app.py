@@ -15,8 +15,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from companion import bus
-from companion.mission import Mission
+from companion.model import bus
+from companion.model.mission import Mission
 from sim.autopilot import Autopilot
 from sim.mavlink_server import Link, MavlinkServer
 from sim.world import build
@@ -75,7 +75,7 @@ class Simulator:
         report_s = 1.0 / self.mission.sensing.report_rate_hz
         recorder = None
         if self.rerun_out is not None:
-            from companion.recording import Recorder
+            from companion.flight.recording import Recorder
 
             recorder = Recorder(self.rerun_out, self.recording_id or "sim")
             recorder.open()

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.mission import Mission
+from companion.model.mission import Mission
 from sim.vehicle import (
     ControllerState,
     Limits,

@@ -16,15 +16,15 @@ from typing import Any
 
 import numpy as np
 
-from companion import bus
-from companion.ingest import Ingest
-from companion.kinematics import KinematicState
-from companion.metrics import flight_metrics
-from companion.mission import Mission
-from companion.plan import Plan, lower_bound_s
-from companion.planners import make_planner
-from companion.safety import violations
-from companion.scene import PlanRequest
+from companion.flight.ingest import Ingest
+from companion.flight.metrics import flight_metrics
+from companion.model import bus
+from companion.model.kinematics import KinematicState
+from companion.model.mission import Mission
+from companion.planning.plan import Plan, lower_bound_s
+from companion.planning.planners import make_planner
+from companion.planning.safety import violations
+from companion.planning.scene import PlanRequest
 from sim.autopilot import Autopilot, Mode
 from sim.vehicle import GRAVITY_M_S2, Setpoint, VehicleState
 from sim.world import build

@@ -1,7 +1,7 @@
 """The autopilot on MAVLink 2, as PX4 presents itself to MAVSDK, pymavlink and GCSs.
 
 System 1, component 1. Translates messages into :class:`sim.autopilot.Autopilot`
-calls (NED ↔ ENU through :mod:`companion.frames` only), acks every command to
+calls (NED ↔ ENU through :mod:`companion.model.frames` only), acks every command to
 its sender, and streams telemetry at PX4-like rates. Bad input is counted,
 logged at a bounded rate and dropped; it never raises out of :meth:`handle`.
 """
@@ -21,7 +21,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion import frames
+from companion.model import frames
 from sim.autopilot import Autopilot, Mode, Result, Severity
 from sim.vehicle import Setpoint
 

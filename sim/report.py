@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from companion.corridor import boundary_at_altitude
-from companion.mission import Mission
-from companion.scene import PlanRequest
+from companion.model.mission import Mission
+from companion.planning.corridor import boundary_at_altitude
+from companion.planning.scene import PlanRequest
 from sim.evaluate import Run, fly
 from sim.world import World
 

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from companion.frames import yaw_enu_to_ned
+from companion.model.frames import yaw_enu_to_ned
 
 GRAVITY_M_S2 = 9.80665
 UP = np.array([0.0, 0.0, 1.0])

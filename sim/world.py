@@ -13,9 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion import radio
-from companion.mission import Mission
-from companion.motion import truth_models
+from companion.model import radio
+from companion.model.mission import Mission
+from companion.model.motion import truth_models
 
 
 @dataclass(frozen=True)

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from conftest import MISSIONS
 
-from companion.astar import astar, blocked_grid
-from companion.dwa import DwaConfig, DwaPlanner, dock, window
-from companion.kinematics import KinematicState, rollout
-from companion.mission import Mission
-from companion.obstacles import clearance_m
-from companion.scene import PlanRequest
+from companion.model.kinematics import KinematicState, rollout
+from companion.model.mission import Mission
+from companion.planning.astar import astar, blocked_grid
+from companion.planning.dwa import DwaConfig, DwaPlanner, dock, window
+from companion.planning.obstacles import clearance_m
+from companion.planning.scene import PlanRequest
 
 
 def path_length(path: list[tuple[int, int]]) -> float:

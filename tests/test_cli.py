@@ -12,7 +12,7 @@ from checks import violations
 from conftest import MISSIONS, mission_dict
 
 from companion import bench
-from companion.mission import Mission
+from companion.model.mission import Mission
 
 PLAN_FIELDS = {
     "mission",

@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 
-from companion.corridor import LegKind, build_legs, initial_path, transit_slots
-from companion.mission import Mission
-from companion.obstacles import correct_points
-from companion.scene import PlanRequest
+from companion.model.mission import Mission
+from companion.planning.corridor import LegKind, build_legs, initial_path, transit_slots
+from companion.planning.obstacles import correct_points
+from companion.planning.scene import PlanRequest
 
 
 def single_jammer_mission(start=(-500.0, 0.0, 20.0), end=(0.0, 600.0, 20.0), data_bits=24e3, obstacles=()) -> Mission:

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from conftest import MISSIONS
 
-from companion.mission import Mission
+from companion.model.mission import Mission
 from sim.evaluate import TIMING_FIELDS, fly
 from sim.report import evaluate, figures, results_json, table
 

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from companion import frames
-from companion.mission import Origin
+from companion.model import frames
+from companion.model.mission import Origin
 
 ORIGIN = Origin(32.06, 118.79, 10.0)
 

@@ -15,8 +15,8 @@ import pytest
 from conftest import MISSIONS
 from simproc import free_port
 
-from companion.ingest import Ingest, Rejection
-from companion.mission import Mission
+from companion.flight.ingest import Ingest, Rejection
+from companion.model.mission import Mission
 
 NOW = 1_700_000_000.0
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from companion.kinematics import (
+from companion.model.kinematics import (
     KinematicState,
     rest_to_rest_time_s,
     rollout,

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from conftest import MISSIONS
 
-from companion.mission import Mission, MissionError, MotionKind
+from companion.model.mission import Mission, MissionError, MotionKind
 
 REFERENCE = (MISSIONS / "reference.toml").read_text()
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from companion import motion
-from companion.prediction import Track, TrackerConfig, TrackPrediction, propagate, update
+from companion.model import motion
+from companion.planning.prediction import Track, TrackerConfig, TrackPrediction, propagate, update
 
 
 def implementations() -> dict[str, motion.MotionModel]:

@@ -10,10 +10,10 @@ import pytest
 from checks import expected_data_bits, violations
 from conftest import MISSIONS, mission_dict
 
-from companion.mission import Mission
-from companion.planners import PLANNERS, Planner, make_planner
-from companion.sca import SolveStatus
-from companion.scene import PlanRequest
+from companion.model.mission import Mission
+from companion.planning.planners import PLANNERS, Planner, make_planner
+from companion.planning.sca import SolveStatus
+from companion.planning.scene import PlanRequest
 
 REFERENCE = MISSIONS / "reference.toml"
 
@@ -90,7 +90,7 @@ def test_impossible_mission_fails_and_is_not_usable(reference: Mission) -> None:
 
 
 def test_unknown_planner_is_a_clear_error(reference: Mission) -> None:
-    from companion.planners import PlannerError
+    from companion.planning.planners import PlannerError
 
     with pytest.raises(PlannerError, match="unknown planner"):
         make_planner("teleport", reference)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from conftest import MISSIONS
 
-from companion import radio
-from companion.mission import Mission
+from companion.model import radio
+from companion.model.mission import Mission
 
 MU0 = (299_792_458.0 / (4 * math.pi * 2e9)) ** 2  # 1.4228e-4
 NOISE_W = 10 ** ((-169 - 30) / 10) * 10e3  # 1.2589e-16 W

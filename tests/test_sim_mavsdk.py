@@ -12,8 +12,8 @@ import pytest
 from conftest import MISSIONS
 from simproc import SimProcess
 
-from companion import frames
-from companion.mission import Mission
+from companion.model import frames
+from companion.model.mission import Mission
 
 pytestmark = pytest.mark.sitl
 

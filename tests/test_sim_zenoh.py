@@ -13,7 +13,7 @@ import pytest
 from conftest import MISSIONS
 from simproc import SimProcess, free_port
 
-from companion import bus
+from companion.model import bus
 
 pytestmark = pytest.mark.sitl
 zenoh = pytest.importorskip("zenoh")

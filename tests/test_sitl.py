@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 from conftest import MISSIONS, mission_dict
 
-from companion import bus
-from companion.mission import Mission
-from companion.planners import make_planner
-from companion.scene import PlanRequest
+from companion.model import bus
+from companion.model.mission import Mission
+from companion.planning.planners import make_planner
+from companion.planning.scene import PlanRequest
 
 pytestmark = [pytest.mark.sitl, pytest.mark.slow]
 REFERENCE = MISSIONS / "reference.toml"

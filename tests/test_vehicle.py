@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from companion.kinematics import rest_to_rest_time_s, trapezoid_distance_m
+from companion.model.kinematics import rest_to_rest_time_s, trapezoid_distance_m
 from sim.vehicle import (
     GRAVITY_M_S2,
     ControllerState,

@@ -9,7 +9,7 @@ import pytest
 from checks import expected_rate_bps
 from conftest import MISSIONS, mission_dict
 
-from companion.mission import Mission, Motion, Sensing
+from companion.model.mission import Mission, Motion, Sensing
 from sim.world import RadioEmulator, World
 from sim.world import Sensing as SensingModel
 

@@ -10,9 +10,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.kinematics import Trajectory
-from companion.mission import Mission
-from companion.obstacles import clearance_m
+from companion.model.kinematics import Trajectory
+from companion.model.mission import Mission
+from companion.planning.obstacles import clearance_m
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.mission import Mission
+from companion.model.mission import Mission
 
 
 def blueprint() -> Any:

@@ -1,7 +1,7 @@
 """The companion's MAVLink link to the autopilot (pymavlink, MAVLink 2).
 
 A thin adapter: non-blocking :meth:`VehicleLink.poll` keeps the latest
-telemetry (converted to the mission's ENU frame through :mod:`companion.frames`),
+telemetry (converted to the mission's ENU frame through :mod:`companion.model.frames`),
 commands are sent and their acks collected by command id, setpoints go out as
 SET_POSITION_TARGET_LOCAL_NED. The link is opened by :meth:`open`, never in the
 constructor. Works with any pymavlink URL (udpin/udpout/tcp/serial with baud),
@@ -22,8 +22,8 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion import frames
-from companion.mission import Mission
+from companion.model import frames
+from companion.model.mission import Mission
 
 log = logging.getLogger(__name__)
 

@@ -2,7 +2,7 @@
 
 Ground-truth models (from the mission's ``motion`` tables) move the world in the
 simulator and feed the planner in ``--oracle`` mode; a tracker's prediction
-(:mod:`companion.prediction`) implements the same protocol for the online planner.
+(:mod:`companion.planning.prediction`) implements the same protocol for the online planner.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from companion.mission import Mission, Motion, MotionKind
+from companion.model.mission import Mission, Motion, MotionKind
 
 
 @runtime_checkable

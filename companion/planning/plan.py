@@ -7,11 +7,11 @@ from typing import Any
 
 import numpy as np
 
-from companion import radio
-from companion.kinematics import Trajectory, rest_to_rest_time_s
-from companion.mission import Mission
-from companion.sca import SolveStatus
-from companion.scene import PlanRequest
+from companion.model import radio
+from companion.model.kinematics import Trajectory, rest_to_rest_time_s
+from companion.model.mission import Mission
+from companion.planning.sca import SolveStatus
+from companion.planning.scene import PlanRequest
 
 
 def expected_bits(req: PlanRequest, traj: Trajectory) -> np.ndarray:

@@ -19,9 +19,9 @@ from enum import Enum
 
 import numpy as np
 
-from companion import radio
-from companion.kinematics import rest_to_rest_time_s, trapezoid_distance_m
-from companion.scene import PlanRequest
+from companion.model import radio
+from companion.model.kinematics import rest_to_rest_time_s, trapezoid_distance_m
+from companion.planning.scene import PlanRequest
 
 
 class LegKind(Enum):
@@ -201,7 +201,7 @@ def densify(legs: list[Leg], req: PlanRequest) -> np.ndarray:
 
 
 def initial_path(req: PlanRequest) -> InitialPath:
-    """Algorithm 1, without obstacle correction (see :mod:`companion.obstacles`)."""
+    """Algorithm 1, without obstacle correction (see :mod:`companion.planning.obstacles`)."""
     legs, order = build_legs(req)
     return InitialPath(tuple(legs), densify(legs, req), req.mission.planner.slot_s, order)
 

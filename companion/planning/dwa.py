@@ -30,14 +30,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion import radio
-from companion.corridor import collection_altitude_m, visit_order
-from companion.kinematics import KinematicState, rollout, transition
-from companion.mission import Mission
-from companion.obstacles import clearance_m
-from companion.plan import Plan, expected_bits, remaining_lower_bound_s
-from companion.sca import SolveStatus
-from companion.scene import PlanRequest
+from companion.model import radio
+from companion.model.kinematics import KinematicState, rollout, transition
+from companion.model.mission import Mission
+from companion.planning.corridor import collection_altitude_m, visit_order
+from companion.planning.obstacles import clearance_m
+from companion.planning.plan import Plan, expected_bits, remaining_lower_bound_s
+from companion.planning.sca import SolveStatus
+from companion.planning.scene import PlanRequest
 
 
 @dataclass(frozen=True)

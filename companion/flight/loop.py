@@ -22,15 +22,15 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from companion.ingest import Ingest
-from companion.kinematics import KinematicState
-from companion.link import VehicleLink
-from companion.mission import Mission
-from companion.motion import TimeShifted, truth_models
-from companion.plan import Plan
-from companion.planners import Planner
-from companion.safety import violations
-from companion.scene import PlanRequest
+from companion.flight.ingest import Ingest
+from companion.flight.link import VehicleLink
+from companion.model.kinematics import KinematicState
+from companion.model.mission import Mission
+from companion.model.motion import TimeShifted, truth_models
+from companion.planning.plan import Plan
+from companion.planning.planners import Planner
+from companion.planning.safety import violations
+from companion.planning.scene import PlanRequest
 
 log = logging.getLogger(__name__)
 

@@ -7,7 +7,7 @@ margins, and its result is sampled exactly onto the slot grid.
 
 Both go beyond the paper's fixed K (taken from the initial path): they bisect
 for the smallest number of intervals for which the SCA finds a plan that passes
-the independent check (:mod:`companion.safety`) and collects every node's data
+the independent check (:mod:`companion.planning.safety`) and collects every node's data
 under the true expected-rate model, keeping the paper's K as the upper end.
 """
 
@@ -22,13 +22,13 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from companion.corridor import InitialPath, initial_path
-from companion.kinematics import Trajectory, rollout
-from companion.mission import Mission
-from companion.obstacles import correct
-from companion.plan import Plan, expected_bits, remaining_lower_bound_s
-from companion.safety import violations
-from companion.sca import (
+from companion.model.kinematics import Trajectory, rollout
+from companion.model.mission import Mission
+from companion.planning.corridor import InitialPath, initial_path
+from companion.planning.obstacles import correct
+from companion.planning.plan import Plan, expected_bits, remaining_lower_bound_s
+from companion.planning.safety import violations
+from companion.planning.sca import (
     ConvexSubproblem,
     ScaConfig,
     SolveStatus,
@@ -38,7 +38,7 @@ from companion.sca import (
     ladder_sizes,
     subproblem,
 )
-from companion.scene import PlanRequest
+from companion.planning.scene import PlanRequest
 
 log = logging.getLogger(__name__)
 
@@ -490,11 +490,11 @@ def make_planner(name: str, mission: Mission) -> Planner:
     if name == "oracle":  # cfc-sca, given the true motion of every node and jammer by its caller
         return CfcScaPlanner(mission, name, FAST_GRID, PAPER_GRID, wants_truth=True)
     if name == "astar-sca":
-        from companion.astar import astar_initial_path
+        from companion.planning.astar import astar_initial_path
 
         return CfcScaPlanner(mission, name, FAST_GRID, initial=astar_initial_path)
     if name == "dwa":
-        from companion.dwa import DwaPlanner
+        from companion.planning.dwa import DwaPlanner
 
         return DwaPlanner(mission, name)
     raise PlannerError(f"unknown planner {name!r} (expected one of {', '.join(PLANNERS)})")

@@ -15,10 +15,10 @@ import math
 
 import numpy as np
 
-from companion import radio
-from companion.corridor import InitialPath, Leg, LegKind, densify, transit_slots, visit_order
-from companion.mission import Obstacle
-from companion.scene import PlanRequest
+from companion.model import radio
+from companion.model.mission import Obstacle
+from companion.planning.corridor import InitialPath, Leg, LegKind, densify, transit_slots, visit_order
+from companion.planning.scene import PlanRequest
 
 GRID_M = 10.0
 

@@ -21,9 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from companion.mission import Mission
-from companion.motion import Static
-from companion.prediction import Track, TrackerConfig, TrackPrediction, innovation_distance, update
+from companion.model.mission import Mission
+from companion.model.motion import Static
+from companion.planning.prediction import Track, TrackerConfig, TrackPrediction, innovation_distance, update
 
 log = logging.getLogger(__name__)
 

@@ -28,7 +28,7 @@ The r_min rows and the data row are elastic (penalised slacks) and the step is
 regularised by a proximal term instead of a hard trust region, so that every
 subproblem is solvable whenever the horizon is kinematically long enough; a
 result counts only after the independent check on the slot grid with the true
-model (:mod:`companion.safety`, :func:`companion.plan.expected_bits`).
+model (:mod:`companion.planning.safety`, :func:`companion.plan.expected_bits`).
 """
 
 from __future__ import annotations
@@ -43,10 +43,10 @@ from enum import Enum
 import casadi as ca
 import numpy as np
 
-from companion import radio
-from companion.kinematics import KinematicState, transition
-from companion.mission import Mission
-from companion.radio import Channel
+from companion.model import radio
+from companion.model.kinematics import KinematicState, transition
+from companion.model.mission import Mission
+from companion.model.radio import Channel
 
 log = logging.getLogger(__name__)
 

@@ -6,8 +6,8 @@ from typing import Any
 
 import numpy as np
 
-from companion.mission import Mission
-from companion.obstacles import clearance_m
+from companion.model.mission import Mission
+from companion.planning.obstacles import clearance_m
 
 
 def flight_metrics(

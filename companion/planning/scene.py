@@ -12,10 +12,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.kinematics import KinematicState
-from companion.mission import Mission
-from companion.motion import MotionModel, Static, truth_models
-from companion.radio import Channel
+from companion.model.kinematics import KinematicState
+from companion.model.mission import Mission
+from companion.model.motion import MotionModel, Static, truth_models
+from companion.model.radio import Channel
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from companion.mission import Origin
+from companion.model.mission import Origin
 
 EARTH_RADIUS_M = 6_371_000.0
 

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.mission import Mission
+from companion.model.mission import Mission
 
 SPEED_OF_LIGHT_M_S = 299_792_458.0
 LN2 = math.log(2.0)

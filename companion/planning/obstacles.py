@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from companion.corridor import InitialPath, Leg, LegKind, densify, transit_slots
-from companion.mission import Obstacle
-from companion.scene import PlanRequest
+from companion.model.mission import Obstacle
+from companion.planning.corridor import InitialPath, Leg, LegKind, densify, transit_slots
+from companion.planning.scene import PlanRequest
 
 
 def clearance_m(points_m: np.ndarray, obstacles: tuple[Obstacle, ...], safe_distance_m: float) -> np.ndarray:
