@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.flight.ingest import Ingest, ZenohInbox
+from companion.flight.ingest import Inbox, Ingest
 from companion.flight.link import VehicleLink
 from companion.flight.loop import ExitReason, FlightLoop, LoopConfig
 from companion.flight.recording import Recorder
@@ -157,7 +157,7 @@ def run(
     recorder = Recorder(out_dir / "companion.rrd", recording_id or str(uuid.uuid4()))
     link = VehicleLink(mavlink_url, mission)
     session = None
-    inbox = ZenohInbox(mission.name)
+    inbox = Inbox(mission.name)
     recorder.open()
     try:
         recorder.mission(mission)

@@ -70,6 +70,8 @@ def run(mission: Mission, planner_name: str = "cfc-sca-fast", max_replans: int =
         new_req = replace(req, start=state, t0_s=t_now, remaining_bits=remaining)
         t1 = time.perf_counter()
         new = planner.replan(new_req, current)
+        if not new.usable:  # as the flight loop does: a failed warm replan is followed by a cold one
+            new = planner.plan(new_req)
         warm_s.append(time.perf_counter() - t1)
         warm_iters.append(new.iterations)
         statuses[new.status.value] = statuses.get(new.status.value, 0) + 1

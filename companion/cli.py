@@ -152,7 +152,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
         raise PlannerError(f"unknown planner {unknown[0]!r} (expected one of {', '.join(PLANNERS)})")
     command = "corridor " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["eval"] else "corridor eval"
     docs = Path(args.docs) if args.docs else None
-    return report.run(args.mission, planners, powers, args.seeds, Path(args.out), docs, command)
+    from companion.flight.executor import Latency
+
+    return report.run(
+        args.mission, planners, powers, args.seeds, Path(args.out), docs, command, latency=Latency(args.latency)
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -221,6 +225,12 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seeds", type=int, default=1)
     e.add_argument("--out", default="runs/eval")
     e.add_argument("--docs", default=None, help="also write a Markdown report here, figures beside it")
+    e.add_argument(
+        "--latency",
+        default="measured",
+        choices=("measured", "deterministic"),
+        help="when a plan reaches the loop: after its measured solve time, or after a fixed time per kind",
+    )
     e.set_defaults(func=cmd_eval)
     return parser
 

@@ -21,12 +21,9 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from companion.flight.metrics import flight_metrics
+from companion.flight.metrics import summarize
 from companion.model import bus
 from companion.model.mission import Mission
-from companion.planning.plan import lower_bound_s
 
 log = logging.getLogger(__name__)
 
@@ -46,52 +43,6 @@ def _zenoh_files(out: Path, port: int) -> tuple[Path, Path]:
     hub.write_text(json.dumps({**common, "listen": {"endpoints": [endpoint]}}, indent=1))
     peer.write_text(json.dumps({**common, "listen": {"endpoints": []}, "connect": {"endpoints": [endpoint]}}, indent=1))
     return hub, peer
-
-
-def summarize(mission: Mission, truth: list[dict], companion: dict) -> dict[str, Any]:
-    """summary.json from the simulator's ground truth and the companion's own record."""
-    start = companion.get("mission_start_wall_s")
-    end = companion.get("completed_wall_s")
-    wall = np.array([r["wall_s"] for r in truth]) if truth else np.zeros(0)
-    window = np.ones(len(truth), dtype=bool)
-    if start is not None:
-        window &= wall >= start
-    if end is not None:
-        window &= wall <= end
-    rows = [r for r, w in zip(truth, window, strict=True) if w]
-    out: dict[str, Any] = {
-        "mission": mission.name,
-        "planner": companion.get("planner"),
-        "completed": False,
-        "exit": companion.get("exit"),
-        "mission_time_s": companion.get("mission_time_s"),
-        "lower_bound_s": lower_bound_s(mission),
-        "bits_required": {n.id: n.data_bits for n in mission.nodes},
-        "bits_collected": {n.id: 0.0 for n in mission.nodes},
-    }
-    if truth:
-        last = truth[-1]["bits"]
-        out["bits_collected"] = {n.id: float(b) for n, b in zip(mission.nodes, last, strict=True)}
-        whole_flight = np.array([r["position_m"] for r in truth])
-        t = np.array([r["t_s"] for r in rows])
-        p = np.array([r["position_m"] for r in rows]).reshape(-1, 3)
-        v = np.array([r["velocity_m_s"] for r in rows]).reshape(-1, 3)
-        out.update(flight_metrics(mission, t, p, v, clearance_position_m=whole_flight))
-    for key in (
-        "replans",
-        "replan_ms",
-        "setpoint_rate_hz",
-        "setpoint_max_gap_ms",
-        "setpoint_jitter_p99_ms",
-        "report_to_plan_ms_p95",
-        "rejected_reports",
-        "rejected_by_kind",
-        "telemetry_samples",
-    ):
-        out[key] = companion.get(key)
-    delivered = all(out["bits_collected"][n.id] >= n.data_bits - 1e-6 for n in mission.nodes)
-    out["completed"] = bool(companion.get("completed")) and delivered
-    return out
 
 
 class _Progress:

@@ -1,43 +1,115 @@
-"""The in-process evaluator: fly planners on a virtual clock, deterministically.
+"""The in-process evaluator: the companion's flight loop on a virtual clock.
 
-The same pieces as SITL without the transports: the simulator's vehicle,
-autopilot (in Offboard), world, sensing noise and radio; the companion's
-ingest (reports and radio counts go through the same JSON validation), tracks,
-planners, hand-over and safety gate. Plans are adopted at their hand-over time
-whatever the solve took (the solve time is measured and reported, but does not
-change the flight), so a run is a function of the mission and its seed.
+No second flight loop: :func:`fly` builds the companion's
+:class:`~companion.flight.loop.FlightLoop` — the same phases, cadence, lead
+times, hand-over, adoption of late plans, safety gate and completion test —
+and drives it with :meth:`FlightLoop.tick` on a virtual clock between steps of
+the simulator's own autopilot and physics (:class:`sim.autopilot.Autopilot`,
+the one ``corridor sim`` serves over MAVLink). What SITL carries over
+transports arrives here in-process: the vehicle through :class:`InProcessVehicle`
+(the loop's :class:`~companion.flight.loop.Vehicle`), the world's reports and
+radio counts as the same JSON payloads through the companion's
+:class:`~companion.flight.ingest.Inbox`, and plans through a
+:class:`~companion.flight.executor.VirtualExecutor`, which hands a plan back at
+its submit time plus its solve time (``measured``, the default) or a fixed rule
+of its work (``deterministic``: the same seed gives identical results).
 """
 
 from __future__ import annotations
 
+import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
-from companion.flight.ingest import Ingest
-from companion.flight.metrics import flight_metrics
+from companion.flight.executor import DeterministicLatency, Latency, VirtualExecutor
+from companion.flight.ingest import Inbox, Ingest
+from companion.flight.link import PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_LOITER, Telemetry
+from companion.flight.loop import FlightLoop, LoopConfig
+from companion.flight.metrics import summarize
 from companion.model import bus
-from companion.model.kinematics import KinematicState
 from companion.model.mission import Mission
-from companion.planning.plan import Plan, lower_bound_s
-from companion.planning.planners import make_planner
-from companion.planning.safety import violations
-from companion.planning.scene import PlanRequest
-from sim.autopilot import Autopilot, Mode
-from sim.vehicle import GRAVITY_M_S2, Setpoint, VehicleState
+from companion.planning.planners import Planner, make_planner
+from sim.autopilot import Autopilot
+from sim.vehicle import Setpoint, VehicleParams
 from sim.world import build
 
 PHYSICS_HZ = 250.0
-SETPOINT_HZ = 30.0
-HANDOVER_S = 0.3
-SERIES_HZ = 10.0
+LOOP_EVERY = 2  # physics steps per loop tick (the companion's loop ticks every few ms)
+TELEMETRY_HZ = 30.0  # LOCAL_POSITION_NED, as the simulator streams it
+TRUTH_HZ = 50.0  # ground-truth rows, as the simulator's truth.jsonl
+SERIES_HZ = 10.0  # rows for the figures
+
+ARM, TAKEOFF, LAND = 400, 22, 21  # MAV_CMD ids the loop reads acks of
+
+
+class InProcessVehicle:
+    """The simulator's autopilot as the loop's vehicle, without MAVLink.
+
+    Commands act at once and are acked like the MAVLink server acks them;
+    telemetry is the autopilot's true state sampled at ``TELEMETRY_HZ`` (the
+    mission origin is the autopilot's home, so no frame offset).
+    """
+
+    url = "in-process"
+
+    def __init__(self, autopilot: Autopilot) -> None:
+        self.ap = autopilot
+        self.telemetry = Telemetry(home_received=True)
+        self.acks: dict[int, int] = {}
+        self._next_position = 0.0
+        self._now = 0.0
+
+    def poll(self, now_s: float) -> None:
+        self._now = now_s
+        t, ap = self.telemetry, self.ap
+        t.heartbeat_s = now_s
+        t.armed = ap.armed
+        t.px4_main, t.px4_sub = ap.mode.value
+        t.landed = int(ap.landed_state)
+        if now_s >= self._next_position:
+            self._next_position = now_s + 1.0 / TELEMETRY_HZ
+            t.position_m = ap.state.position_m.copy()
+            t.velocity_m_s = ap.state.velocity_m_s.copy()
+            t.position_stamp_s = now_s
+            t.position_samples += 1
+        t.statustexts.extend(text for _, text in ap.statustexts)
+        ap.statustexts.clear()
+
+    def connected(self, now_s: float, timeout_s: float = 3.0) -> bool:
+        return now_s - self.telemetry.heartbeat_s <= timeout_s
+
+    def heartbeat(self) -> None:
+        pass
+
+    def arm(self) -> None:
+        self.acks[ARM] = int(self.ap.arm())
+
+    def takeoff(self, altitude_m: float) -> None:
+        self.acks[TAKEOFF] = int(self.ap.takeoff(altitude_m - self.ap.home_m[2]))
+
+    def offboard(self) -> None:
+        self.ap.set_px4_mode(PX4_MAIN_OFFBOARD, 0)
+
+    def hold(self) -> None:
+        self.ap.set_px4_mode(PX4_MAIN_AUTO, PX4_SUB_LOITER)
+
+    def land(self) -> None:
+        self.acks[LAND] = int(self.ap.land())
+
+    def setpoint(
+        self, position_m: np.ndarray, velocity_m_s: np.ndarray, acceleration_m_s2: np.ndarray, time_boot_ms: int = 0
+    ) -> None:
+        sp = Setpoint(np.asarray(position_m, float), np.asarray(velocity_m_s, float), np.asarray(acceleration_m_s2))
+        self.ap.offboard_setpoint(sp, self._now)
 
 
 @dataclass
 class Run:
-    """One flight: its summary (summary.json fields) and series for the figures."""
+    """One flight: its summary (summary.json fields) and mission-time series for the figures."""
 
     planner: str
     node_power_mw: float
@@ -47,139 +119,100 @@ class Run:
     wall_s: float = 0.0
 
 
-def fly(mission: Mission, planner_name: str, seed: int, time_limit_s: float = 300.0) -> Run:
-    """Fly one mission with one planner and one seed on the virtual clock."""
+def fly(
+    mission: Mission,
+    planner_name: str,
+    seed: int,
+    time_limit_s: float = 300.0,
+    latency: Latency = Latency.MEASURED,
+    rule: DeterministicLatency | None = None,
+    vehicle: VehicleParams | None = None,
+    wrap_planner: Callable[[Planner], Planner] | None = None,
+) -> Run:
+    """Fly one mission with one planner and one seed on the virtual clock.
+
+    ``latency`` and ``rule``: when plans reach the loop (see
+    :class:`~companion.flight.executor.VirtualExecutor`). ``vehicle`` changes the
+    simulated airframe (e.g. a wind); ``wrap_planner`` wraps the planner (fault
+    injection in tests).
+    """
     wall0 = time.perf_counter()
     mission = replace(mission, seed=int(seed))
-    world, sensing, radio = build(mission)
-    ingest = Ingest(mission)
+    _world, sensing, radio = build(mission)
+    ap = Autopilot(mission, vehicle or VehicleParams())
+    link = InProcessVehicle(ap)
     planner = make_planner(planner_name, mission)
-    truth_nodes, truth_jammers = world.models()
-    oracle = bool(getattr(planner, "wants_truth", False))
-    ap = Autopilot(mission)
-    start = np.asarray(mission.uav.start_m, dtype=float)
-    ap.state = VehicleState(start.copy(), np.zeros(3), np.array([0.0, 0.0, GRAVITY_M_S2]), on_ground=False)
-    ap.armed, ap.mode, ap.has_flown = True, Mode.OFFBOARD, True
-    dt = 1.0 / PHYSICS_HZ
-    slot, report_s, period = (
-        mission.planner.slot_s,
-        1.0 / mission.sensing.report_rate_hz,
-        mission.planner.replan_period_s,
+    if wrap_planner is not None:
+        planner = wrap_planner(planner)
+    inbox, ingest = Inbox(mission.name), Ingest(mission)
+    loop = FlightLoop(
+        mission,
+        planner,
+        link,
+        ingest,
+        inbox.drain,
+        config=LoopConfig(time_limit_s=time_limit_s),
+        clock=lambda: t,
+        truth_epoch_s=0.0,
+        executor=VirtualExecutor(planner, latency, rule or DeterministicLatency()),
     )
-
-    def feed_reports(t: float) -> None:
-        for rep in sensing.reports(t, t):
-            ingest.report(rep.kind, bus.encode(rep.to_json()), t)
-
-    def request(state: KinematicState, t0: float) -> PlanRequest:
-        nodes, jammers = (truth_nodes, truth_jammers) if oracle else ingest.models()
-        return PlanRequest(mission, state, t0, tuple(nodes), tuple(jammers), ingest.remaining_bits())
-
-    feed_reports(0.0)
-    solve_ms: list[float] = []
-    t0w = time.perf_counter()
-    plan: Plan = planner.plan(request(KinematicState.at_rest(start), 0.0))
-    first_plan_s = time.perf_counter() - t0w
-    if not plan.usable or violations(mission, plan.trajectory, check_end=False):
-        return _failed(mission, planner_name, seed, f"no first plan: {plan.detail}", wall0)
-    if hasattr(planner, "prepare_replans"):
-        planner.prepare_replans(plan)
-    next_plan: Plan | None = None
-    t, next_sp, next_slot, next_report, next_replan, next_series = 0.0, 0.0, slot, report_s, period, 0.0
+    fleet, dt = mission.name, 1.0 / PHYSICS_HZ
+    slot_s, report_s = mission.planner.slot_s, 1.0 / mission.sensing.report_rate_hz
+    t, step = 0.0, 0
+    next_slot, next_report, next_truth, next_series = slot_s, 0.0, 0.0, 0.0
+    truth: list[dict[str, Any]] = []
     rows: dict[str, list] = {k: [] for k in ("t", "p", "v", "bits", "rate")}
     last_rates = np.zeros(len(mission.nodes))
-    replans = rejected_plans = 0
-    done_t: float | None = None
-    while t < time_limit_s:
-        t += dt
-        if next_plan is not None and t >= next_plan.t0_s:
-            plan, next_plan = next_plan, None
-        if t + 1e-9 >= next_report:
-            next_report += report_s
-            feed_reports(t)
+    deadline = time_limit_s + 120.0  # take-off and landing on top of the loop's own limit
+    while loop.exit is None and not loop.mission_over and t < deadline:
+        if step % LOOP_EVERY == 0:
+            loop.tick(t)
+        step += 1
+        t = step * dt
+        ap.tick(t, dt)
         if t + 1e-9 >= next_slot:
-            next_slot += slot
+            next_slot += slot_s
             for i, sample in enumerate(radio.slot(t, ap.state.position_m, t)):
                 last_rates[i] = sample.rate_bps
-                ingest.radio(bus.encode(sample.to_json()), t)
-        if t + 1e-9 >= next_replan and next_plan is None:
-            next_replan += period
-            t_h = t + HANDOVER_S
-            state = plan.trajectory.sample(t_h - plan.t0_s)
-            w0 = time.perf_counter()
-            new = planner.replan(request(state, t_h), plan)
-            solve_ms.append((time.perf_counter() - w0) * 1e3)
-            replans += 1
-            if new.usable and not violations(mission, new.trajectory, check_end=False):
-                next_plan = new
-            else:
-                rejected_plans += 1
-        if t + 1e-9 >= next_sp:
-            next_sp += 1.0 / SETPOINT_HZ
-            s = plan.trajectory.sample(t - plan.t0_s)
-            ap.offboard_setpoint(Setpoint(s.position_m, s.velocity_m_s, s.acceleration_m_s2), t)
-        ap.tick(t, dt)
-        if t + 1e-9 >= next_series:
-            next_series += 1.0 / SERIES_HZ
-            rows["t"].append(t)
+                inbox.put(bus.radio_key(fleet, sample.node_id), bus.encode(sample.to_json()))
+        if t + 1e-9 >= next_report:
+            next_report += report_s
+            for rep in sensing.reports(t, t):
+                key = bus.node_report_key if rep.kind == "node" else bus.jammer_report_key
+                inbox.put(key(fleet, rep.id), bus.encode(rep.to_json()))
+        if t + 1e-9 >= next_truth:
+            next_truth += 1.0 / TRUTH_HZ
+            truth.append(_truth_row(t, ap, radio.received_bits))
+        start = loop.stats.mission_start_s
+        if start is not None and t >= start and t + 1e-9 >= next_series:
+            next_series = t + 1.0 / SERIES_HZ
+            rows["t"].append(t - start)
             rows["p"].append(ap.state.position_m.copy())
             rows["v"].append(ap.state.velocity_m_s.copy())
             rows["bits"].append(radio.received_bits.copy())
             rows["rate"].append(last_rates.copy())
-            p, v = ap.state.position_m, ap.state.velocity_m_s
-            end = np.asarray(mission.uav.end_m)
-            if ingest.remaining_bits().max() <= 0.0 and np.linalg.norm(p - end) <= 2.0 and np.linalg.norm(v) < 0.5:
-                done_t = t
-                break
+    loop.executor.stop()
+    record = {"planner": planner_name, **loop.summary()}
+    if record["exit"] is None:
+        record["exit"] = "no first plan" if loop.stats.mission_start_s is None else "timeout"
+    summary = summarize(mission, truth, record)
+    summary["latency"] = latency.value
+    summary["virtual_time_s"] = t
     series = {k: np.array(v) for k, v in rows.items()}
-    summary = _summary(mission, planner_name, series, done_t, replans, solve_ms, ingest, rejected_plans)
-    summary["first_plan_s"] = first_plan_s
-    return Run(planner_name, mission.nodes[0].power_mw, int(seed), summary, series, time.perf_counter() - wall0)
+    node_power = mission.nodes[0].power_mw if mission.nodes else math.nan
+    return Run(planner_name, node_power, int(seed), summary, series, time.perf_counter() - wall0)
 
 
-def _summary(
-    mission: Mission,
-    planner: str,
-    s: dict,
-    done_t: float | None,
-    replans: int,
-    solve_ms: list[float],
-    ingest: Ingest,
-    rejected_plans: int,
-) -> dict[str, Any]:
-    ms = np.asarray(solve_ms)
+def _truth_row(t: float, ap: Autopilot, bits: np.ndarray) -> dict[str, Any]:
+    st = ap.state
     return {
-        "mission": mission.name,
-        "planner": planner,
-        "completed": done_t is not None,
-        "exit": "completed" if done_t is not None else "timeout",
-        "mission_time_s": done_t,
-        "lower_bound_s": lower_bound_s(mission),
-        "bits_required": {n.id: n.data_bits for n in mission.nodes},
-        "bits_collected": {n.id: float(b) for n, b in zip(mission.nodes, s["bits"][-1], strict=True)},
-        **flight_metrics(mission, s["t"], s["p"], s["v"]),
-        "replans": replans,
-        "replans_rejected": rejected_plans,
-        "replan_ms": {"p50": float(np.percentile(ms, 50)), "p95": float(np.percentile(ms, 95)), "max": float(ms.max())}
-        if ms.size
-        else None,
-        "solve_times_ms": [round(x, 3) for x in solve_ms],
-        "setpoint_rate_hz": SETPOINT_HZ,
-        "rejected_reports": ingest.counters.rejected_total,
+        "t_s": t,
+        "wall_s": t,
+        "position_m": st.position_m.tolist(),
+        "velocity_m_s": st.velocity_m_s.tolist(),
+        "bits": bits.tolist(),
     }
-
-
-def _failed(mission: Mission, planner: str, seed: int, why: str, wall0: float) -> Run:
-    summary = {
-        "mission": mission.name,
-        "planner": planner,
-        "completed": False,
-        "exit": why,
-        "mission_time_s": None,
-        "lower_bound_s": lower_bound_s(mission),
-    }
-    return Run(planner, mission.nodes[0].power_mw, seed, summary, {}, time.perf_counter() - wall0)
 
 
 #: Fields that are wall-clock measurements, not part of the flight (excluded from determinism).
-TIMING_FIELDS = ("replan_ms", "solve_times_ms", "first_plan_s")
+TIMING_FIELDS = ("replan_ms", "first_plan_s", "setpoint_jitter_p99_ms", "report_to_plan_ms_p95")

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.flight.executor import Latency
 from companion.model.mission import Mission
 from companion.planning.corridor import boundary_at_altitude
 from companion.planning.scene import PlanRequest
@@ -32,7 +33,12 @@ COLORS = {
 
 
 def evaluate(
-    mission: Mission, planners: list[str], powers: list[float] | None, seeds: int, progress: bool = True
+    mission: Mission,
+    planners: list[str],
+    powers: list[float] | None,
+    seeds: int,
+    progress: bool = True,
+    latency: Latency = Latency.MEASURED,
 ) -> list[Run]:
     combos = [(p, w, s) for w in (powers or [None]) for p in planners for s in range(seeds)]
     runs = []
@@ -41,7 +47,7 @@ def evaluate(
         m = mission.with_node_power(power) if power is not None else mission
         if progress:
             _bar(k, len(combos), f"{planner} {m.nodes[0].power_mw:g} mW seed {seed}", time.perf_counter() - t0)
-        runs.append(fly(m, planner, mission.seed + seed))
+        runs.append(fly(m, planner, mission.seed + seed, latency=latency))
     if progress:
         _bar(len(combos), len(combos), "done", time.perf_counter() - t0)
         print(file=sys.stderr)
@@ -58,6 +64,7 @@ def _bar(done: int, total: int, what: str, elapsed: float) -> None:
 def results_json(mission: Mission, runs: list[Run]) -> dict[str, Any]:
     return {
         "mission": mission.name,
+        "latency": runs[0].summary.get("latency") if runs else None,
         "runs": [{"planner": r.planner, "node_power_mw": r.node_power_mw, "seed": r.seed, **r.summary} for r in runs],
     }
 
@@ -229,11 +236,12 @@ def run(
     out: Path,
     docs: Path | None = None,
     command: str = "corridor eval",
+    latency: Latency = Latency.MEASURED,
 ) -> int:
     mission = Mission.from_file(mission_path)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    runs = evaluate(mission, planners, powers, seeds)
+    runs = evaluate(mission, planners, powers, seeds, latency=latency)
     wall = time.perf_counter() - t0
     (out / "results.json").write_text(json.dumps(results_json(mission, runs), indent=1) + "\n")
     figs = figures(mission, runs, out)

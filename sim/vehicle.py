@@ -34,6 +34,7 @@ class VehicleParams:
     hover_power_w: float = 180.0
     battery_wh: float = 100.0
     battery_cells: int = 4
+    wind_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)  # ENU; drag acts on the airspeed
 
 
 @dataclass(frozen=True)
@@ -106,7 +107,7 @@ def step(state: VehicleState, command: ThrustCommand, params: VehicleParams, dt_
     f_des = limit_thrust(command.thrust_m_s2, params)
     blend = 1.0 - math.exp(-dt_s / params.attitude_tau_s)
     f = state.thrust_m_s2 + (f_des - state.thrust_m_s2) * blend
-    accel = f - GRAVITY_M_S2 * UP - params.drag_per_s * state.velocity_m_s
+    accel = f - GRAVITY_M_S2 * UP - params.drag_per_s * (state.velocity_m_s - np.asarray(params.wind_m_s))
     v = state.velocity_m_s + accel * dt_s
     p = state.position_m + v * dt_s
     on_ground = False

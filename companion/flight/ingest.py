@@ -5,7 +5,7 @@ JSON, missing or non-finite fields, out-of-range values, unknown ids, stale or
 out-of-order stamps are counted per kind, logged once per kind per interval, and
 dropped. Valid reports update a constant-velocity track per entity; radio
 counts give the data each node still has to deliver. The Zenoh adapter
-(:class:`ZenohInbox`) only queues samples from Zenoh's thread.
+(:class:`Inbox`) only queues samples from Zenoh's thread or the evaluator's world.
 """
 
 from __future__ import annotations
@@ -243,11 +243,13 @@ class Ingest:
         return out
 
 
-class ZenohInbox:
-    """Zenoh subscribers that queue (key, payload, kind) from Zenoh's thread.
+class Inbox:
+    """A bounded queue of (key, payload) samples between their source and the loop.
 
-    Bounded: beyond ``maxsize`` samples wait, the oldest is dropped and counted
-    as an overflow rejection by the owner (:meth:`drain`).
+    In flight the source is Zenoh (:meth:`subscribe`: its callbacks run on a
+    Zenoh thread); in the evaluator, the in-process world calls :meth:`put`.
+    Beyond ``maxsize`` waiting samples a new one is dropped and counted as an
+    overflow rejection by the owner (:meth:`drain`).
     """
 
     def __init__(self, fleet: str, maxsize: int = 20_000) -> None:
@@ -266,9 +268,12 @@ class ZenohInbox:
             self._subscribers.append(session.declare_subscriber(pattern, self._on_sample))
 
     def _on_sample(self, sample: Any) -> None:
-        item = (str(sample.key_expr), sample.payload.to_bytes())
+        self.put(str(sample.key_expr), sample.payload.to_bytes())
+
+    def put(self, key: str, payload: bytes) -> None:
+        """Queue one sample (thread-safe)."""
         try:
-            self.queue.put_nowait(item)
+            self.queue.put_nowait((key, payload))
         except queue.Full:
             with self._lock:
                 self.overflow += 1

@@ -1,12 +1,25 @@
 """The flight loop (paper Algorithm 4): fly the mission while replanning.
 
-The main thread polls MAVLink and the Zenoh inbox, streams setpoints sampled
-from the current plan at ``setpoint_hz`` and runs the flight phases; a worker
-thread plans, so a solve never blocks the stream. Every ``replan_period_s`` (and
-at once when a report leaves its predicted uncertainty) the loop asks for a
-plan that starts ``handover_s`` ahead from the current plan's state there — so
-the setpoints have no jump — warm-started from the current plan. A late,
-failed or unsafe plan is dropped and the current one kept.
+One clock-agnostic loop serves the companion and the evaluator. :meth:`FlightLoop.tick`
+advances it to a time given by its driver: the companion's :meth:`FlightLoop.run`
+calls it on the wall clock every few milliseconds; the evaluator (``sim.evaluate``)
+calls it on a virtual clock between steps of the simulated vehicle. What the loop
+talks to is passed in: a :class:`Vehicle` (the MAVLink link, or the evaluator's
+in-process autopilot), an ingest with its inbox, and a
+:class:`~companion.flight.executor.PlanExecutor` (a worker thread, or a virtual
+one that hands a plan back when its solve would have finished).
+
+Each tick polls the vehicle and the inbox, collects finished plans, runs the
+flight phases and streams setpoints sampled from the current plan at
+``setpoint_hz``. Every ``replan_period_s`` (and at once when a report leaves its
+predicted uncertainty) it asks for a plan that starts a lead time ahead — the
+lead follows the measured latency of that kind of request (first, warm, cold) —
+from the current plan's state there, so the setpoints have no jump; from the
+vehicle's measured state instead when the tracking error exceeds
+``tracking_error_m`` / ``tracking_error_m_s``. A plan that arrives late is not
+lost: the first plan is re-timed (the vehicle hovers at rest at start_m), a
+late replan becomes the warm start of an immediate re-anchored request. A
+failed warm replan is followed by a cold one; unsafe plans are never sent.
 """
 
 from __future__ import annotations
@@ -14,16 +27,17 @@ from __future__ import annotations
 import enum
 import logging
 import math
-import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
 
+from companion.flight.executor import PlanExecutor, PlanResult, RequestKind, ThreadedExecutor
 from companion.flight.ingest import Ingest
-from companion.flight.link import VehicleLink
+from companion.flight.link import Telemetry
 from companion.model.kinematics import KinematicState
 from companion.model.mission import Mission
 from companion.model.motion import TimeShifted, truth_models
@@ -59,15 +73,66 @@ class Phase(enum.Enum):
 
 @dataclass(frozen=True)
 class LoopConfig:
+    """Timing of the loop; times in seconds of the loop's clock.
+
+    ``handover_s`` is the least lead of a warm replan; the lead of each kind of
+    request is ``lead_margin`` × the largest recent latency of that kind (plus a
+    setpoint period), at least its configured minimum, at most ``max_lead_s``.
+    ``tracking_error_m`` / ``tracking_error_m_s``: beyond these position /
+    velocity errors between the vehicle and the plan, a replan starts from the
+    vehicle's measured state instead of the plan's.
+    """
+
     setpoint_hz: float = 30.0
     handover_s: float = 0.3
-    prestream_s: float = 1.5
     first_plan_lead_s: float = 2.5
+    cold_lead_s: float = 2.5
+    lead_margin: float = 1.5
+    max_lead_s: float = 15.0
+    prestream_s: float = 1.5
     link_wait_s: float = 30.0
     link_timeout_s: float = 3.0
     time_limit_s: float = 600.0
     command_retry_s: float = 1.0
     status_hz: float = 2.0
+    tracking_error_m: float = 3.0
+    tracking_error_m_s: float = 2.0
+    late_tolerance_s: float = 0.05
+
+    def __post_init__(self) -> None:
+        for name in ("setpoint_hz", "handover_s", "first_plan_lead_s", "cold_lead_s", "max_lead_s", "status_hz"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"LoopConfig.{name} must be positive")
+        if self.lead_margin < 1.0:
+            raise ValueError("LoopConfig.lead_margin must be at least 1")
+
+
+class Vehicle(Protocol):
+    """What the loop needs of the autopilot: the MAVLink link or an in-process one."""
+
+    url: str
+    telemetry: Telemetry
+    acks: dict[int, int]
+
+    def poll(self, now_s: float) -> None: ...
+
+    def connected(self, now_s: float, timeout_s: float = 3.0) -> bool: ...
+
+    def heartbeat(self) -> None: ...
+
+    def arm(self) -> None: ...
+
+    def takeoff(self, altitude_m: float) -> None: ...
+
+    def offboard(self) -> None: ...
+
+    def hold(self) -> None: ...
+
+    def land(self) -> None: ...
+
+    def setpoint(
+        self, position_m: np.ndarray, velocity_m_s: np.ndarray, acceleration_m_s2: np.ndarray, time_boot_ms: int = 0
+    ) -> None: ...
 
 
 class Sink(Protocol):
@@ -76,58 +141,23 @@ class Sink(Protocol):
     def __call__(self, what: str, **values: Any) -> None: ...
 
 
-class PlannerWorker:
-    """Runs a planner in a thread: the latest request wins, results come back queued."""
-
-    def __init__(self, planner: Planner) -> None:
-        self.planner = planner
-        self._requests: queue.Queue = queue.Queue(maxsize=1)
-        self.results: queue.Queue = queue.Queue()
-        self._thread = threading.Thread(target=self._run, name="planner", daemon=True)
-        self.busy = False
-
-    def start(self, prepare: PlanRequest | None = None) -> None:
-        self._prepare = prepare
-        self._thread.start()
-
-    def submit(self, tag: str, req: PlanRequest, previous: Plan | None) -> None:
-        try:
-            self._requests.get_nowait()
-        except queue.Empty:
-            pass
-        self.busy = True
-        self._requests.put((tag, req, previous))
-
-    def stop(self) -> None:
-        self._requests.put(None)
-
-    def _run(self) -> None:
-        if self._prepare is not None and hasattr(self.planner, "prepare"):
-            self.planner.prepare(self._prepare)
-        while True:
-            job = self._requests.get()
-            if job is None:
-                return
-            tag, req, previous = job
-            t0 = time.perf_counter()
-            try:
-                plan = self.planner.plan(req) if previous is None else self.planner.replan(req, previous)
-                if previous is None and plan.usable and hasattr(self.planner, "prepare_replans"):
-                    self.planner.prepare_replans(plan)
-            except (ValueError, RuntimeError, ArithmeticError) as exc:  # a solver error must not kill the loop
-                log.error("planner raised %s: %s", type(exc).__name__, exc)
-                plan = None
-            self.results.put((tag, req, plan, time.perf_counter() - t0))
-            self.busy = not self._requests.empty()
+def _no_sink(what: str, **values: Any) -> None:
+    if what == "event":
+        log.log(logging.WARNING if values.get("level") == "WARN" else logging.DEBUG, "%s", values["text"])
 
 
 @dataclass
 class Stats:
-    replans: int = 0
+    replans: int = 0  # replan requests submitted (warm, cold and re-anchored)
     replans_adopted: int = 0
     replans_late: int = 0
-    replans_rejected: int = 0
+    replans_reanchored: int = 0
+    replans_rejected: int = 0  # failed, fallback or unsafe: never sent
+    cold_replans: int = 0
+    replans_from_measured: int = 0
+    planner_errors: int = 0
     replan_s: list[float] = field(default_factory=list)
+    latency_s: dict[str, list[float]] = field(default_factory=dict)
     setpoint_times: list[float] = field(default_factory=list)
     report_to_plan_s: list[float] = field(default_factory=list)
     first_plan_s: float | None = None
@@ -140,18 +170,20 @@ class FlightLoop:
         self,
         mission: Mission,
         planner: Planner,
-        link: VehicleLink,
+        link: Vehicle,
         ingest: Ingest,
-        drain: Any,
-        sink: Sink,
+        drain: Callable[[Ingest, float], int],
+        sink: Sink = _no_sink,
         config: LoopConfig = LoopConfig(),
-        clock: Any = time.time,
+        clock: Callable[[], float] = time.time,
         truth_epoch_s: float | None = None,
+        executor: PlanExecutor | None = None,
     ) -> None:
         self.mission, self.link, self.ingest, self.drain, self.sink = mission, link, ingest, drain, sink
         self.cfg = config
         self.clock = clock
-        self.worker = PlannerWorker(planner)
+        self.planner = planner
+        self.executor: PlanExecutor = executor if executor is not None else ThreadedExecutor(planner, clock)
         self.truth = None
         if getattr(planner, "wants_truth", False):
             nodes, jammers = truth_models(mission)
@@ -162,7 +194,8 @@ class FlightLoop:
         self.plan: Plan | None = None
         self.next_plan: Plan | None = None
         self.stats = Stats()
-        self._phase_since = clock()
+        self._started = False
+        self._phase_since: float | None = None
         self._last_cmd = -math.inf
         self._next_setpoint = 0.0
         self._next_heartbeat = 0.0
@@ -173,14 +206,20 @@ class FlightLoop:
         self._end_reason: ExitReason | None = None
         self._last_report_s = -math.inf
         self._request_report_s = -math.inf
+        self._pending_anchor: Plan | None = None  # a late plan to warm-start the next request from
 
     # -------------------------------------------------------------- helpers
-    def _set_phase(self, phase: Phase) -> None:
+    @property
+    def mission_over(self) -> bool:
+        """The mission has ended (completed, timed out or aborted); landing may still follow."""
+        return self._end_reason is not None or self.exit is not None
+
+    def _set_phase(self, phase: Phase, now: float) -> None:
         if phase is not self.phase:
             log.info("phase %s → %s", self.phase.value, phase.value)
             self.sink("event", text=f"phase {phase.value}")
             self.phase = phase
-            self._phase_since = self.clock()
+            self._phase_since = now
             self._last_cmd = -math.inf
 
     def _retry(self, now: float) -> bool:
@@ -202,6 +241,19 @@ class FlightLoop:
     def _safe(self, plan: Plan) -> list[str]:
         return violations(self.mission, plan.trajectory)
 
+    def lead_s(self, kind: RequestKind) -> float:
+        """How far ahead a request of ``kind`` starts: its recent latency × margin, within bounds."""
+        floor = {
+            RequestKind.FIRST: self.cfg.first_plan_lead_s,
+            RequestKind.WARM: self.cfg.handover_s,
+            RequestKind.COLD: self.cfg.cold_lead_s,
+        }[kind]
+        seen = self.stats.latency_s.get(kind.value, [])[-20:]
+        if not seen:
+            return floor
+        lead = self.cfg.lead_margin * max(seen) + 1.0 / self.cfg.setpoint_hz
+        return float(min(max(floor, lead), self.cfg.max_lead_s))
+
     # --------------------------------------------------------------- stream
     def _stream(self, now: float) -> None:
         if now < self._next_setpoint:
@@ -219,76 +271,134 @@ class FlightLoop:
         self.link.setpoint(p, v, a, int((now % 4e6) * 1000))
         self.stats.setpoint_times.append(now)
 
+    def _plan_at(self, t: float) -> Plan | None:
+        """The plan the stream follows at time t (the pending one once its start has come)."""
+        if self.next_plan is not None and self.next_plan.t0_s <= t:
+            return self.next_plan
+        return self.plan
+
     # ---------------------------------------------------------------- plans
     def _collect(self, now: float) -> None:
-        while True:
-            try:
-                tag, req, plan, elapsed = self.worker.results.get_nowait()
-            except queue.Empty:
-                return
-            if tag == "first":
-                self.stats.first_plan_s = elapsed
-            else:
-                self.stats.replan_s.append(elapsed)
-            self.sink("series", name="replan_ms", value=elapsed * 1e3)
-            if plan is None or not plan.usable:
-                self.stats.replans_rejected += 1
-                why = "planner error" if plan is None else f"{plan.status.value}: {plan.detail}"
-                self.sink("event", text=f"{tag} plan dropped ({why})", level="WARN")
-                if tag == "first":
-                    self._pending_first = False
-                continue
-            bad = self._safe(plan)
-            if bad:
-                self.stats.replans_rejected += 1
-                self.sink("event", text=f"{tag} plan unsafe, not sent: {bad[0]}", level="WARN")
-                if tag == "first":
-                    self._pending_first = False
-                continue
-            if tag == "first" and now > req.t0_s + 0.05:
-                # the vehicle hovers at rest at start_m until the first plan: a late one is re-timed
-                self.sink("event", text=f"first plan late by {now - req.t0_s:.2f} s, re-timed", level="WARN")
-                plan = replace(plan, t0_s=now + 0.1)
-                req = replace(req, t0_s=plan.t0_s)
-            elif now > req.t0_s + 0.05:
-                self.stats.replans_late += 1
-                self.sink("event", text=f"{tag} plan late by {now - req.t0_s:.2f} s, dropped", level="WARN")
-                continue
-            if self.plan is None:
-                self.plan = plan
-            else:
-                self.next_plan = plan  # the stream switches at its t0, where it joins the current plan
-            self.stats.replans_adopted += 1
-            if tag == "replan" and self._request_report_s > -math.inf:
-                self.stats.report_to_plan_s.append(plan.t0_s - self._request_report_s)
-            if tag == "first":
+        for result in self.executor.collect(now):
+            self._take(result, now)
+
+    def _take(self, result: PlanResult, now: float) -> None:
+        kind, req, plan = result.kind, result.request, result.plan
+        self.stats.latency_s.setdefault(kind.value, []).append(result.latency_s)
+        if kind is RequestKind.FIRST:
+            self.stats.first_plan_s = result.latency_s
+        else:
+            self.stats.replan_s.append(result.latency_s)
+        self.sink("series", name="replan_ms", value=result.latency_s * 1e3)
+        if plan is None:
+            self.stats.planner_errors += 1
+        if plan is None or not plan.usable:
+            self.stats.replans_rejected += 1
+            why = f"planner error ({result.error})" if plan is None else f"{plan.status.value}: {plan.detail}"
+            self.sink("event", text=f"{kind.value} plan dropped ({why})", level="WARN")
+            if kind is RequestKind.FIRST:
                 self._pending_first = False
-                self.stats.mission_start_s = plan.t0_s
-                self._next_replan = plan.t0_s + self.mission.planner.replan_period_s
-            self.sink("plan", plan=plan, request=req)
-            left = plan.trajectory.duration_s
-            self.sink("event", text=f"{tag} plan adopted: {left:.1f} s to go, {plan.status.value}")
+            elif kind is RequestKind.WARM and plan is not None and self.plan is not None:
+                self._submit(RequestKind.COLD, now, None)  # the warm start failed: plan from scratch now
+            return
+        bad = self._safe(plan)
+        if bad:
+            self.stats.replans_rejected += 1
+            self.sink("event", text=f"{kind.value} plan unsafe, not sent: {bad[0]}", level="WARN")
+            if kind is RequestKind.FIRST:
+                self._pending_first = False
+            return
+        late_s = now - req.t0_s
+        if late_s > self.cfg.late_tolerance_s:
+            self.stats.replans_late += kind is not RequestKind.FIRST
+            if kind is RequestKind.FIRST:
+                # the vehicle hovers at rest at start_m until the first plan: a late one is re-timed
+                self.sink("event", text=f"first plan late by {late_s:.2f} s, re-timed", level="WARN")
+                plan = replace(plan, t0_s=now + 1.0 / self.cfg.setpoint_hz)
+                req = replace(req, t0_s=plan.t0_s)
+            else:
+                # the vehicle has flown past the plan's start: re-anchor it onto the current plan
+                self.stats.replans_reanchored += 1
+                self.sink("event", text=f"{kind.value} plan late by {late_s:.2f} s, re-anchored", level="WARN")
+                self._pending_anchor = plan
+                self._submit(RequestKind.WARM, now, plan)
+                return
+        if self.plan is None:
+            self.plan = plan
+        else:
+            self.next_plan = plan  # the stream switches at its t0, where it joins the current plan
+        self._pending_anchor = None
+        self.stats.replans_adopted += 1
+        if kind is not RequestKind.FIRST and self._request_report_s > -math.inf:
+            self.stats.report_to_plan_s.append(plan.t0_s - self._request_report_s)
+        if kind is RequestKind.FIRST:
+            self._pending_first = False
+            self.stats.mission_start_s = plan.t0_s
+            self._next_replan = plan.t0_s + self.mission.planner.replan_period_s
+        self.sink("plan", plan=plan, request=req)
+        left = plan.trajectory.duration_s
+        self.sink("event", text=f"{kind.value} plan adopted: {left:.1f} s to go, {plan.status.value}")
+
+    def _start_state(self, t0: float, now: float) -> KinematicState:
+        """The plan's state at t0, or the vehicle's measured state carried to t0 when tracking is poor."""
+        base = self._plan_at(t0)
+        assert base is not None
+        state = base.trajectory.sample(t0 - base.t0_s)
+        tel = self.link.telemetry
+        current = self._plan_at(now)
+        if tel.position_m is None or tel.velocity_m_s is None or current is None or now < current.t0_s:
+            return state
+        here = current.trajectory.sample(now - current.t0_s)
+        e_p = tel.position_m - here.position_m
+        e_v = tel.velocity_m_s - here.velocity_m_s
+        if np.linalg.norm(e_p) <= self.cfg.tracking_error_m and np.linalg.norm(e_v) <= self.cfg.tracking_error_m_s:
+            return state
+        self.stats.replans_from_measured += 1
+        self.sink(
+            "event",
+            text=f"tracking error {np.linalg.norm(e_p):.1f} m, {np.linalg.norm(e_v):.1f} m/s: replan from the vehicle",
+            level="WARN",
+        )
+        u = self.mission.uav
+        p = state.position_m + e_p
+        p[2] = min(max(p[2], u.min_alt_m + 0.5), u.max_alt_m - 0.5)
+        v = state.velocity_m_s + e_v
+        speed = float(np.linalg.norm(v))
+        if speed > 0.97 * u.max_speed_m_s:
+            v = v * (0.97 * u.max_speed_m_s / speed)
+        a = state.acceleration_m_s2
+        accel = float(np.linalg.norm(a))
+        if accel > 0.97 * u.max_accel_m_s2:
+            a = a * (0.97 * u.max_accel_m_s2 / accel)
+        return KinematicState(p, v, a)
+
+    def _submit(self, kind: RequestKind, now: float, previous: Plan | None) -> None:
+        t0 = now + self.lead_s(kind)
+        base = self._plan_at(t0)
+        if base is None:
+            return
+        start = self._start_state(t0, now)
+        self.stats.replans += 1
+        self.stats.cold_replans += kind is RequestKind.COLD
+        self._request_report_s = self._last_report_s
+        self._next_replan = now + self.mission.planner.replan_period_s
+        self.executor.submit(kind, self._request(start, t0), previous, now)
 
     def _maybe_replan(self, now: float) -> None:
-        if self.plan is None or self.worker.busy:
+        if self.plan is None or self.executor.busy:
             return
         surprise = self.ingest.take_surprises()
         if now < self._next_replan and not surprise:
             return
         if surprise:
             self.sink("event", text=f"replan: {', '.join(surprise)} left its predicted uncertainty")
-        self._next_replan = now + self.mission.planner.replan_period_s
-        t0 = now + self.cfg.handover_s
-        base = self.next_plan if self.next_plan is not None and self.next_plan.t0_s <= t0 else self.plan
-        state = base.trajectory.sample(t0 - base.t0_s)
-        self.stats.replans += 1
-        self._request_report_s = self._last_report_s
-        self.worker.submit("replan", self._request(state, t0), base)
+        previous = self._pending_anchor or self._plan_at(now + self.lead_s(RequestKind.WARM))
+        self._submit(RequestKind.WARM, now, previous)
 
     # ---------------------------------------------------------------- phases
     def _done(self, now: float) -> bool:
         t = self.link.telemetry
-        if t.position_m is None or self.ingest.remaining_bits().max() > 0.0:
+        if t.position_m is None or t.velocity_m_s is None or self.ingest.remaining_bits().max() > 0.0:
             return False
         end = np.asarray(self.mission.uav.end_m)
         return bool(np.linalg.norm(t.position_m - end) <= 2.0 and np.linalg.norm(t.velocity_m_s) < 0.5)
@@ -296,139 +406,157 @@ class FlightLoop:
     def _step_phase(self, now: float) -> None:
         t = self.link.telemetry
         u = self.mission.uav
+        since = now - (self._phase_since if self._phase_since is not None else now)
         if self.phase is Phase.WAIT_LINK:
             if self.link.connected(now, self.cfg.link_timeout_s) and t.home_received and t.position_m is not None:
-                self._set_phase(Phase.ARM)
-            elif now - self._phase_since > self.cfg.link_wait_s:
+                self._set_phase(Phase.ARM, now)
+            elif since > self.cfg.link_wait_s:
                 log.error("no autopilot on %s after %.0f s", self.link.url, self.cfg.link_wait_s)
-                self._finish(ExitReason.LINK_LOST)
+                self._finish(ExitReason.LINK_LOST, now)
             elif self._retry(now):
                 self._last_cmd = now + 4.0  # say it every 5 s
                 what = "heartbeat" if not self.link.connected(now) else "home position and local position"
                 self.sink(
-                    "event",
-                    text=f"waiting for the autopilot's {what} on {self.link.url} ({now - self._phase_since:.0f} s)",
-                    level="WARN",
+                    "event", text=f"waiting for the autopilot's {what} on {self.link.url} ({since:.0f} s)", level="WARN"
                 )
             return
         if not self.link.connected(now, self.cfg.link_timeout_s) and self.phase is not Phase.DONE:
             log.error("no heartbeat from the autopilot for %.1f s", self.cfg.link_timeout_s)
-            self._finish(ExitReason.LINK_LOST)
+            self._finish(ExitReason.LINK_LOST, now)
             return
         if self.phase is Phase.ARM:
             if t.armed:
-                self._set_phase(Phase.TAKEOFF)
+                self._set_phase(Phase.TAKEOFF, now)
             elif self._retry(now):
                 self.link.arm()
         elif self.phase is Phase.TAKEOFF:
             if t.position_m is not None and t.position_m[2] >= u.start_m[2] - 1.0:
                 self._hold_m = np.array([t.position_m[0], t.position_m[1], u.start_m[2]])
-                self._set_phase(Phase.PRESTREAM)
+                self._set_phase(Phase.PRESTREAM, now)
             elif self.link.acks.get(TAKEOFF_CMD) != ACCEPTED and self._retry(now):
                 self.link.takeoff(u.start_m[2])
         elif self.phase is Phase.PRESTREAM:
             self._stream(now)
-            if now - self._phase_since >= self.cfg.prestream_s:
-                self._set_phase(Phase.OFFBOARD)
+            if since >= self.cfg.prestream_s:
+                self._set_phase(Phase.OFFBOARD, now)
         elif self.phase is Phase.OFFBOARD:
             self._stream(now)
             if t.in_offboard:
-                self._set_phase(Phase.FLY)
+                self._set_phase(Phase.FLY, now)
             elif self._retry(now):
                 self.link.offboard()
         elif self.phase is Phase.FLY:
-            if self.plan is None and not self._pending_first:
+            if self.plan is None and not self._pending_first and not self.executor.busy:
                 start = KinematicState.at_rest(u.start_m)
                 self._pending_first = True
-                self.worker.submit("first", self._request(start, now + self.cfg.first_plan_lead_s), None)
+                lead = self.lead_s(RequestKind.FIRST)
+                self.executor.submit(RequestKind.FIRST, self._request(start, now + lead), None, now)
             self._stream(now)
             self._maybe_replan(now)
-            if not t.in_offboard and now - self._phase_since > 1.0:
+            if not t.in_offboard and since > 1.0:
                 self.sink("event", text="autopilot left offboard", level="WARN")
-                self._finish(ExitReason.ABORTED)
+                self._finish(ExitReason.ABORTED, now)
             elif self._done(now):
                 self.stats.completed_s = now
                 self.sink("event", text=f"mission complete in {self.mission_time(now):.1f} s")
                 self._end_reason = ExitReason.COMPLETED
-                self._set_phase(Phase.HOLD)
-            elif now - self._phase_since > self.cfg.time_limit_s:
+                self._set_phase(Phase.HOLD, now)
+            elif since > self.cfg.time_limit_s:
                 self._end_reason = ExitReason.TIMEOUT
-                self._set_phase(Phase.HOLD)
+                self._set_phase(Phase.HOLD, now)
         elif self.phase is Phase.HOLD:
             if t.in_hold:
-                self._set_phase(Phase.LAND)
+                self._set_phase(Phase.LAND, now)
             elif self._retry(now):
                 self.link.hold()
         elif self.phase is Phase.LAND:
             if not t.armed and t.on_ground:
-                self._finish(self._end_reason or ExitReason.COMPLETED)
+                self._finish(self._end_reason or ExitReason.COMPLETED, now)
             elif self.link.acks.get(LAND_CMD) != ACCEPTED and self._retry(now):
                 self.link.land()
 
-    def _finish(self, reason: ExitReason) -> None:
+    def _finish(self, reason: ExitReason, now: float) -> None:
         self.exit = reason
         self.sink("event", text=f"exit: {reason.value}", level="INFO" if reason is ExitReason.COMPLETED else "WARN")
-        self._set_phase(Phase.DONE)
+        self._set_phase(Phase.DONE, now)
 
-    # ------------------------------------------------------------------- run
-    def run(self, stop: threading.Event) -> ExitReason:
-        """Fly until done, the time limit, link loss, or ``stop`` (then Hold and exit)."""
-        self.worker.start(prepare=self._request(KinematicState.at_rest(self.mission.uav.start_m), self.clock()))
+    # ------------------------------------------------------------------ drive
+    def start(self, now: float) -> None:
+        """Start the executor (it builds the cold problem before the first request)."""
+        self._started = True
+        self._phase_since = now
+        self.executor.start(self._request(KinematicState.at_rest(self.mission.uav.start_m), now), now)
+
+    def tick(self, now: float) -> None:
+        """Advance the loop to ``now`` (seconds on the driver's clock)."""
+        if not self._started:
+            self.start(now)
+        self.link.poll(now)
+        if self.drain(self.ingest, now):
+            self._last_report_s = now
+        if now >= self._next_heartbeat:
+            self._next_heartbeat = now + 1.0
+            self.link.heartbeat()
+        self._collect(now)
+        self._step_phase(now)
+        if now >= self._next_status:
+            self._next_status = now + 1.0 / self.cfg.status_hz
+            self.sink("status", loop=self, now=now)
+        self.sink("tick", loop=self, now=now)
+
+    def abort(self, now: float) -> None:
+        """Operator stop: Hold if flying, then exit."""
+        if self.link.telemetry.armed and self.link.connected(now):
+            self.link.hold()
+        self._finish(ExitReason.ABORTED, now)
+
+    def run(self, stop: threading.Event, period_s: float = 0.004) -> ExitReason:
+        """Fly on the wall clock until done, the time limit, link loss, or ``stop`` (then Hold and exit)."""
         try:
             while self.exit is None:
                 now = self.clock()
                 if stop.is_set():
-                    if self.link.telemetry.armed and self.link.connected(now):
-                        self.link.hold()
-                    self._finish(ExitReason.ABORTED)
+                    self.abort(now)
                     break
-                self.link.poll(now)
-                n = self.drain(self.ingest, now)
-                if n:
-                    self._last_report_s = now
-                if now >= self._next_heartbeat:
-                    self._next_heartbeat = now + 1.0
-                    self.link.heartbeat()
-                self._collect(now)
-                self._step_phase(now)
-                if now >= self._next_status:
-                    self._next_status = now + 1.0 / self.cfg.status_hz
-                    self.sink("status", loop=self, now=now)
-                self.sink("tick", loop=self, now=now)
-                time.sleep(0.004)
+                self.tick(now)
+                time.sleep(period_s)
         finally:
-            self.worker.stop()
+            self.executor.stop()
         assert self.exit is not None
         return self.exit
 
     def summary(self) -> dict[str, Any]:
         times = np.asarray(self.stats.setpoint_times)
         gaps = np.diff(times) if times.size > 1 else np.zeros(0)
-        in_flight = times[times >= (self.stats.mission_start_s or math.inf)]
+        start, end = self.stats.mission_start_s or math.inf, self.stats.completed_s or math.inf
+        in_flight = times[(times >= start) & (times <= end)]
         rate = (len(in_flight) - 1) / (in_flight[-1] - in_flight[0]) if len(in_flight) > 1 else 0.0
         ms = np.asarray(self.stats.replan_s) * 1e3
         pct = (lambda q: float(np.percentile(ms, q))) if ms.size else (lambda q: None)
+        s = self.stats
         return {
-            "exit": self.exit.value if self.exit else None,
-            "completed": self.exit is ExitReason.COMPLETED,
-            "mission_start_wall_s": self.stats.mission_start_s,
-            "completed_wall_s": self.stats.completed_s,
-            "mission_time_s": (self.stats.completed_s - self.stats.mission_start_s)
-            if self.stats.completed_s and self.stats.mission_start_s
-            else None,
-            "replans": self.stats.replans,
-            "replans_adopted": self.stats.replans_adopted,
-            "replans_late": self.stats.replans_late,
-            "replans_rejected": self.stats.replans_rejected,
+            "exit": self.exit.value if self.exit else (self._end_reason.value if self._end_reason else None),
+            "completed": (self.exit or self._end_reason) is ExitReason.COMPLETED,
+            "mission_start_wall_s": s.mission_start_s,
+            "completed_wall_s": s.completed_s,
+            "mission_time_s": (s.completed_s - s.mission_start_s) if s.completed_s and s.mission_start_s else None,
+            "replans": s.replans,
+            "replans_adopted": s.replans_adopted,
+            "replans_late": s.replans_late,
+            "replans_reanchored": s.replans_reanchored,
+            "replans_rejected": s.replans_rejected,
+            "cold_replans": s.cold_replans,
+            "replans_from_measured": s.replans_from_measured,
+            "planner_errors": s.planner_errors,
             "replan_ms": {"p50": pct(50), "p95": pct(95), "max": float(ms.max()) if ms.size else None},
-            "first_plan_s": self.stats.first_plan_s,
+            "first_plan_s": s.first_plan_s,
             "setpoint_rate_hz": rate,
             "setpoint_max_gap_ms": float(gaps.max() * 1e3) if gaps.size else None,
             "setpoint_jitter_p99_ms": float(np.percentile(np.abs(gaps - 1.0 / self.cfg.setpoint_hz), 99) * 1e3)
             if gaps.size
             else None,
-            "report_to_plan_ms_p95": float(np.percentile(np.asarray(self.stats.report_to_plan_s) * 1e3, 95))
-            if self.stats.report_to_plan_s
+            "report_to_plan_ms_p95": float(np.percentile(np.asarray(s.report_to_plan_s) * 1e3, 95))
+            if s.report_to_plan_s
             else None,
             "rejected_reports": self.ingest.counters.rejected_total,
             "rejected_by_kind": dict(self.ingest.counters.rejected),

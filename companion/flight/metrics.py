@@ -8,6 +8,7 @@ import numpy as np
 
 from companion.model.mission import Mission
 from companion.planning.obstacles import clearance_m
+from companion.planning.plan import lower_bound_s
 
 
 def flight_metrics(
@@ -41,4 +42,66 @@ def flight_metrics(
         geofence_ok=bool(np.all((p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1))),
         end_error_m=float(np.linalg.norm(p[-1] - np.asarray(mission.uav.end_m))),
     )
+    return out
+
+
+def summarize(mission: Mission, truth: list[dict], companion: dict) -> dict[str, Any]:
+    """summary.json from ground truth and the flight loop's own record.
+
+    ``truth`` rows (SITL: the simulator's truth.jsonl; evaluation: the in-process
+    vehicle) hold ``wall_s`` on the loop's clock, ``t_s``, ``position_m``,
+    ``velocity_m_s`` and ``bits`` (the radio's delivered bits per node); metrics
+    are taken between the loop's mission start and completion, obstacle
+    clearance over the whole flight. ``companion`` is :meth:`FlightLoop.summary`
+    (plus ``planner``).
+    """
+    start = companion.get("mission_start_wall_s")
+    end = companion.get("completed_wall_s")
+    wall = np.array([r["wall_s"] for r in truth]) if truth else np.zeros(0)
+    window = np.ones(len(truth), dtype=bool)
+    if start is not None:
+        window &= wall >= start
+    if end is not None:
+        window &= wall <= end
+    rows = [r for r, w in zip(truth, window, strict=True) if w]
+    out: dict[str, Any] = {
+        "mission": mission.name,
+        "planner": companion.get("planner"),
+        "completed": False,
+        "exit": companion.get("exit"),
+        "mission_time_s": companion.get("mission_time_s"),
+        "lower_bound_s": lower_bound_s(mission),
+        "bits_required": {n.id: n.data_bits for n in mission.nodes},
+        "bits_collected": {n.id: 0.0 for n in mission.nodes},
+    }
+    if truth:
+        last = truth[-1]["bits"]
+        out["bits_collected"] = {n.id: float(b) for n, b in zip(mission.nodes, last, strict=True)}
+        whole_flight = np.array([r["position_m"] for r in truth])
+        t = np.array([r["t_s"] for r in rows])
+        p = np.array([r["position_m"] for r in rows]).reshape(-1, 3)
+        v = np.array([r["velocity_m_s"] for r in rows]).reshape(-1, 3)
+        out.update(flight_metrics(mission, t, p, v, clearance_position_m=whole_flight))
+    for key in (
+        "replans",
+        "replans_adopted",
+        "replans_late",
+        "replans_reanchored",
+        "replans_rejected",
+        "cold_replans",
+        "replans_from_measured",
+        "planner_errors",
+        "first_plan_s",
+        "replan_ms",
+        "setpoint_rate_hz",
+        "setpoint_max_gap_ms",
+        "setpoint_jitter_p99_ms",
+        "report_to_plan_ms_p95",
+        "rejected_reports",
+        "rejected_by_kind",
+        "telemetry_samples",
+    ):
+        out[key] = companion.get(key)
+    delivered = all(out["bits_collected"][n.id] >= n.data_bits - 1e-6 for n in mission.nodes)
+    out["completed"] = bool(companion.get("completed")) and delivered
     return out

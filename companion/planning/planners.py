@@ -375,9 +375,9 @@ class CfcScaPlanner:
         """Warm replan: the previous plan, shifted to ``req.t0_s``, as reference and guess.
 
         Keeps the previous arrival time (real-time iteration: ``warm_iterations``
-        SCA steps per replan, the SCA carrying on across replans); if that is not
-        verified feasible, plans cold; if that fails too, returns the previous
-        plan with status ``fallback``.
+        SCA steps per replan, the SCA carrying on across replans). If that is not
+        verified feasible the plan is ``failed``: the caller decides whether to
+        plan cold (the flight loop does, with a cold request's lead time).
         """
         t_start = time.perf_counter()
         cfg = self.coarse
@@ -400,11 +400,17 @@ class CfcScaPlanner:
             return self._result(
                 req, att, SolveStatus.FEASIBLE, t_start, stats, previous.initial_path_m, previous.paper_slots, "warm"
             )
-        log.info("%s: warm replan not verified (%s); planning cold", self.name, att.reason)
-        cold = self._plan(req, refine=False)  # in flight: the coarse search only, the fine grid is too slow
-        if cold.usable:
-            return replace(cold, solve_time_s=time.perf_counter() - t_start)
-        return fallback(previous, req, time.perf_counter() - t_start, cold.detail)
+        log.info("%s: warm replan not verified (%s)", self.name, att.reason)
+        return self._result(
+            req,
+            att,
+            SolveStatus.FAILED,
+            t_start,
+            stats,
+            previous.initial_path_m,
+            previous.paper_slots,
+            f"warm replan not verified: {att.reason}",
+        )
 
 
 def cfc_initial_path(req: PlanRequest) -> InitialPath:

@@ -1,0 +1,228 @@
+"""Where plans are computed: a worker thread in flight, a virtual one in evaluation.
+
+The flight loop submits a request and later collects what came back; it never
+calls a planner itself. :class:`ThreadedExecutor` runs the planner in a thread
+on the wall clock (the companion). :class:`VirtualExecutor` solves at once
+in-process and hands the plan back when its solve would have finished on the
+loop's clock — the submit time plus its latency, measured (the solve's wall
+time) or given by a fixed rule (:class:`Latency`) — so the evaluator's loop sees
+late plans exactly as the companion's does.
+
+Both catch every exception a planner raises: it is logged with its traceback,
+counted, and reported to the loop as a result without a plan. A planner error
+never ends the worker.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+from companion.planning.plan import Plan
+from companion.planning.planners import Planner
+from companion.planning.scene import PlanRequest
+
+log = logging.getLogger(__name__)
+
+
+class RequestKind(enum.Enum):
+    """What the loop asks for; each kind has its own expected latency."""
+
+    FIRST = "first"  # the first plan, cold, from rest at start_m
+    WARM = "warm"  # a replan warm-started from the current plan
+    COLD = "cold"  # a replan from scratch (after a warm replan failed)
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """A finished request: the plan (None when the planner raised) and its latency on the loop's clock."""
+
+    kind: RequestKind
+    request: PlanRequest
+    plan: Plan | None
+    latency_s: float
+    submitted_s: float
+    error: str = ""
+
+
+class Latency(enum.Enum):
+    """How the virtual executor times a solve."""
+
+    MEASURED = "measured"  # the solve's wall time on this machine
+    DETERMINISTIC = "deterministic"  # a fixed rule of the solve's work, so a seed gives one flight
+
+
+@dataclass(frozen=True)
+class DeterministicLatency:
+    """The fixed rule: one latency per kind of request, whatever the solve took (seconds)."""
+
+    first_s: float = 2.0
+    warm_s: float = 0.05
+    cold_s: float = 1.5
+
+    def __call__(self, kind: RequestKind) -> float:
+        return {RequestKind.FIRST: self.first_s, RequestKind.WARM: self.warm_s, RequestKind.COLD: self.cold_s}[kind]
+
+
+class PlanExecutor(Protocol):
+    """The loop's side of planning."""
+
+    @property
+    def busy(self) -> bool:
+        """A request is being solved (the loop submits one at a time)."""
+        ...
+
+    @property
+    def errors(self) -> int:
+        """Planner exceptions caught so far."""
+        ...
+
+    def start(self, prepare: PlanRequest | None, now_s: float) -> None: ...
+
+    def submit(self, kind: RequestKind, req: PlanRequest, previous: Plan | None, now_s: float) -> None: ...
+
+    def collect(self, now_s: float) -> list[PlanResult]:
+        """Results whose solve has finished by ``now_s``."""
+        ...
+
+    def stop(self) -> None: ...
+
+
+def _solve(planner: Planner, kind: RequestKind, req: PlanRequest, previous: Plan | None) -> tuple[Plan | None, str]:
+    """Run one request; every exception is caught, logged with its traceback and returned as text."""
+    try:
+        if kind is RequestKind.WARM:
+            assert previous is not None
+            plan = planner.replan(req, previous)
+        else:
+            plan = planner.plan(req)
+        if kind is RequestKind.FIRST and plan.usable and hasattr(planner, "prepare_replans"):
+            planner.prepare_replans(plan)
+        return plan, ""
+    except Exception as exc:  # the worker must survive any planner bug
+        log.exception("planner %s raised on a %s request", getattr(planner, "name", "?"), kind.value)
+        return None, f"{type(exc).__name__}: {exc}"
+
+
+def _prepare(planner: Planner, req: PlanRequest | None) -> None:
+    if req is None or not hasattr(planner, "prepare"):
+        return
+    try:
+        planner.prepare(req)
+    except Exception:
+        log.exception("planner %s failed to prepare; it will build on first use", getattr(planner, "name", "?"))
+
+
+class ThreadedExecutor:
+    """The planner in a worker thread; the latest request wins, results come back queued."""
+
+    def __init__(self, planner: Planner, clock: Callable[[], float] = time.time) -> None:
+        self.planner = planner
+        self.clock = clock
+        self._requests: queue.Queue = queue.Queue(maxsize=1)
+        self._results: queue.Queue[PlanResult] = queue.Queue()
+        self._thread: threading.Thread | None = None
+        self._busy = threading.Event()
+        self._errors = 0
+        self._prepare_req: PlanRequest | None = None
+
+    @property
+    def busy(self) -> bool:
+        return self._busy.is_set()
+
+    @property
+    def errors(self) -> int:
+        return self._errors
+
+    def start(self, prepare: PlanRequest | None, now_s: float) -> None:
+        self._prepare_req = prepare
+        self._thread = threading.Thread(target=self._run, name="planner", daemon=True)
+        self._thread.start()
+
+    def submit(self, kind: RequestKind, req: PlanRequest, previous: Plan | None, now_s: float) -> None:
+        try:
+            self._requests.get_nowait()
+        except queue.Empty:
+            pass
+        self._busy.set()
+        self._requests.put((kind, req, previous, now_s))
+
+    def collect(self, now_s: float) -> list[PlanResult]:
+        out = []
+        while True:
+            try:
+                out.append(self._results.get_nowait())
+            except queue.Empty:
+                return out
+
+    def stop(self) -> None:
+        self._requests.put(None)
+
+    def _run(self) -> None:
+        _prepare(self.planner, self._prepare_req)
+        while True:
+            job = self._requests.get()
+            if job is None:
+                return
+            kind, req, previous, submitted = job
+            plan, error = _solve(self.planner, kind, req, previous)
+            if error:
+                self._errors += 1
+            done = self.clock()
+            self._results.put(PlanResult(kind, req, plan, done - submitted, submitted, error))
+            if self._requests.empty():
+                self._busy.clear()
+
+
+class VirtualExecutor:
+    """Solves in-process at submit time; the result is collected at submit time plus its latency."""
+
+    def __init__(
+        self,
+        planner: Planner,
+        latency: Latency = Latency.MEASURED,
+        rule: DeterministicLatency = DeterministicLatency(),
+    ) -> None:
+        self.planner = planner
+        self.latency = latency
+        self.rule = rule
+        self._pending: list[tuple[float, PlanResult]] = []
+        self._errors = 0
+
+    @property
+    def busy(self) -> bool:
+        return bool(self._pending)
+
+    @property
+    def errors(self) -> int:
+        return self._errors
+
+    def start(self, prepare: PlanRequest | None, now_s: float) -> None:
+        _prepare(self.planner, prepare)
+
+    def submit(self, kind: RequestKind, req: PlanRequest, previous: Plan | None, now_s: float) -> None:
+        wall0 = time.perf_counter()
+        plan, error = _solve(self.planner, kind, req, previous)
+        wall = time.perf_counter() - wall0
+        if error:
+            self._errors += 1
+        latency = wall if self.latency is Latency.MEASURED else self.rule(kind)
+        self._pending = [(now_s + latency, PlanResult(kind, req, plan, latency, now_s, error))]
+
+    def collect(self, now_s: float) -> list[PlanResult]:
+        ready = [r for t, r in self._pending if t <= now_s]
+        self._pending = [(t, r) for t, r in self._pending if t > now_s]
+        return ready
+
+    def next_ready_s(self) -> float | None:
+        """When the pending result becomes available (the evaluator may skip idle time to it)."""
+        return self._pending[0][0] if self._pending else None
+
+    def stop(self) -> None:
+        self._pending.clear()

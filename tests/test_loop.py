@@ -1,0 +1,112 @@
+"""The one flight loop: planner bugs, late plans and tracking errors, flown in-process.
+
+Each flight is the companion's :class:`FlightLoop` driven on a virtual clock by
+the evaluator, with the simulator's autopilot and physics and real CasADi solves.
+"""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+from conftest import MISSIONS
+
+from companion.flight.executor import DeterministicLatency, Latency, RequestKind, ThreadedExecutor
+from companion.model.mission import Mission
+from companion.planning.plan import Plan
+from companion.planning.planners import Planner, make_planner
+from companion.planning.scene import PlanRequest
+from sim.evaluate import fly
+from sim.vehicle import VehicleParams
+
+pytestmark = pytest.mark.slow
+
+
+class Faulty:
+    """A real planner whose replans number ``bad`` raise the given exceptions."""
+
+    def __init__(self, inner: Planner, bad: dict[int, BaseException]) -> None:
+        self.inner, self.bad, self.calls = inner, bad, 0
+        self.name = inner.name
+
+    def __getattr__(self, name: str):  # prepare, prepare_replans, wants_truth
+        return getattr(self.inner, name)
+
+    def plan(self, req: PlanRequest) -> Plan:
+        return self.inner.plan(req)
+
+    def replan(self, req: PlanRequest, previous: Plan) -> Plan:
+        self.calls += 1
+        if self.calls in self.bad:
+            raise self.bad[self.calls]
+        return self.inner.replan(req, previous)
+
+
+def reference() -> Mission:
+    return Mission.from_file(MISSIONS / "reference.toml")
+
+
+def assert_clean_completion(s: dict) -> None:
+    assert s["completed"], s["exit"]
+    assert all(s["bits_collected"][k] >= v for k, v in s["bits_required"].items())
+    assert s["min_obstacle_clearance_m"] > 0.0 and s["geofence_ok"]
+
+
+def test_the_threaded_worker_survives_any_exception() -> None:
+    mission = reference()
+    planner = Faulty(make_planner("cfc-sca-fast", mission), {1: AssertionError("boom"), 2: IndexError("out")})
+    ex = ThreadedExecutor(planner)
+    req = PlanRequest.initial(mission, oracle=True)
+    ex.start(None, time.time())
+    ex.submit(RequestKind.FIRST, req, None, time.time())
+    results = []
+    deadline = time.time() + 120.0
+    while len(results) < 3 and time.time() < deadline:
+        results += ex.collect(time.time())
+        if len(results) == 1 and not ex.busy:
+            first = results[0].plan
+            assert first is not None and first.usable
+            for _ in range(2):  # two replans that raise, one after the other
+                ex.submit(RequestKind.WARM, req, first, time.time())
+                while ex.busy:
+                    time.sleep(0.01)
+                results += ex.collect(time.time())
+        time.sleep(0.01)
+    ex.stop()
+    assert [r.plan is None for r in results] == [False, True, True]
+    assert "AssertionError" in results[1].error and "IndexError" in results[2].error
+    assert ex.errors == 2
+
+
+def test_planner_bugs_do_not_end_the_flight() -> None:
+    mission = reference()
+    bad = {3: AssertionError("injected"), 4: IndexError("injected"), 9: KeyError("injected")}
+    run = fly(
+        mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC, wrap_planner=lambda p: Faulty(p, bad)
+    )
+    s = run.summary
+    assert_clean_completion(s)
+    assert s["planner_errors"] == 3
+    assert s["replans"] >= 20 and s["replans_adopted"] >= 20  # it kept replanning after the errors
+
+
+def test_late_replans_are_reanchored_and_the_lead_follows_latency() -> None:
+    mission = reference()
+    slow = DeterministicLatency(warm_s=0.8)  # longer than the 0.3 s hand-over the loop starts with
+    run = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC, rule=slow)
+    s = run.summary
+    assert_clean_completion(s)
+    assert s["replans_late"] >= 1 and s["replans_reanchored"] == s["replans_late"]
+    # once the loop has seen the latency, requests lead by enough: few of the replans are late
+    assert s["replans_late"] <= 3 and s["replans_adopted"] >= 20
+
+
+def test_a_headwind_is_corrected_by_replanning_from_the_measured_state() -> None:
+    mission = reference()
+    windy = VehicleParams(wind_m_s=(-10.0, 0.0, 0.0), drag_per_s=0.28)
+    run = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC, vehicle=windy)
+    s = run.summary
+    assert_clean_completion(s)
+    assert s["replans_from_measured"] >= 1
+    calm = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC).summary
+    assert calm["replans_from_measured"] == 0
