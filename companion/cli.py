@@ -53,6 +53,17 @@ def cmd_plan(args: argparse.Namespace) -> int:
         f"mission time {plan.mission_time_s:.1f} s = {ratio:.3f} × lower bound {plan.lower_bound_s:.1f} s "
         f"(K = {plan.trajectory.slots} slots; the paper's K from the initial path: {plan.paper_slots})"
     )
+    if plan.kinematic_limit_s is not None:
+        print(
+            f"kinematic    limit {plan.kinematic_limit_s:.2f} s (obstacle-aware fastest flight, data ignored): "
+            f"{plan.mission_time_s / plan.kinematic_limit_s:.3f} × it"
+        )
+    if plan.probes:
+        probes = ", ".join(
+            f"{k * plan.trajectory.slot_s:g} s/{g * plan.trajectory.slot_s:g}{'✓' if ok else '✗'}"
+            for k, g, ok in plan.probes
+        )
+        print(f"search       {len(plan.probes)} probes (horizon/grid, ✓ verified): {probes}")
     for node, got, need in zip(mission.nodes, plan.expected_bits, plan.required_bits, strict=True):
         print(f"data         {node.id}: {got / 1e3:.1f} kbit expected of {need / 1e3:.1f} kbit")
     speed = np.linalg.norm(plan.trajectory.velocity_m_s, axis=1).max()

@@ -11,6 +11,7 @@ from checks import expected_data_bits, violations
 from conftest import MISSIONS, mission_dict
 
 from companion.model.mission import Mission
+from companion.planning.kinematic import kinematic_limit
 from companion.planning.planners import PLANNERS, Planner, make_planner
 from companion.planning.sca import SolveStatus
 from companion.planning.scene import PlanRequest
@@ -47,6 +48,9 @@ def test_protocol_replan_continues_from_the_given_state(planned: tuple) -> None:
     state = plan.trajectory.sample(t)
     warm_req = replace(req, start=state, t0_s=t)
     new = planner.replan(warm_req, plan)
+    if not new.usable:  # a warm start may fail to verify: the flight loop then plans cold, as here
+        assert new.status is SolveStatus.FAILED and "warm" in new.detail
+        new = getattr(planner, "plan_cold", planner.plan)(warm_req)
     assert new.usable, new.detail
     np.testing.assert_allclose(new.trajectory.position_m[0], state.position_m, atol=1e-9)
     np.testing.assert_allclose(new.trajectory.velocity_m_s[0], state.velocity_m_s, atol=1e-9)
@@ -57,19 +61,42 @@ def test_protocol_replan_continues_from_the_given_state(planned: tuple) -> None:
     assert [v for v in bad if not v.startswith("node")] == []
 
 
+_ORACLE_PLANS: dict[float, object] = {}
+
+
+def oracle_plan(power_mw: float):
+    """The reference mission's oracle plan at a node power (solved once per test process)."""
+    if power_mw not in _ORACLE_PLANS:
+        mission = Mission.from_file(REFERENCE).with_node_power(power_mw)
+        _ORACLE_PLANS[power_mw] = make_planner("cfc-sca", mission).plan(PlanRequest.initial(mission, oracle=True))
+    return _ORACLE_PLANS[power_mw]
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("power_mw", [100.0, 200.0, 500.0])
 def test_oracle_reference_plan_meets_every_constraint(power_mw: float) -> None:
     mission = Mission.from_file(REFERENCE).with_node_power(power_mw)
-    plan = make_planner("cfc-sca", mission).plan(PlanRequest.initial(mission, oracle=True))
+    plan = oracle_plan(power_mw)
     assert plan.usable, plan.detail
     data = plan.to_json(mission)
     truth = mission_dict(REFERENCE, power_mw)
     assert violations(truth, data) == []
     # the planner's own bookkeeping agrees with the independent channel code
     assert expected_data_bits(truth, data)["n1"] == pytest.approx(data["expected_bits"]["n1"], rel=1e-9)
-    # and the minimum-time search beat the paper's K
+    # and the minimum-time search beat the paper's K, and says how (every probe: horizon, grid, outcome)
     assert plan.trajectory.slots < plan.paper_slots
+    search = data["search"]
+    assert search and any(p["feasible"] for p in search) and min(p["grid_s"] for p in search) == pytest.approx(0.1)
+
+
+@pytest.mark.slow
+def test_oracle_time_is_non_increasing_in_power_and_reaches_the_kinematic_limit() -> None:
+    times = {w: oracle_plan(w).mission_time_s for w in (100.0, 200.0, 500.0)}
+    assert times[100.0] + 1e-9 >= times[200.0] and times[200.0] + 1e-9 >= times[500.0], times
+    assert abs(times[500.0] - round(times[500.0])) > 1e-6, "quantised to whole seconds"
+    limit = kinematic_limit(Mission.from_file(REFERENCE)).time_s
+    assert oracle_plan(500.0).kinematic_limit_s == pytest.approx(limit)
+    assert limit <= times[500.0] <= 1.04 * limit
 
 
 @pytest.mark.slow

@@ -100,6 +100,8 @@ def _solve(planner: Planner, kind: RequestKind, req: PlanRequest, previous: Plan
         if kind is RequestKind.WARM:
             assert previous is not None
             plan = planner.replan(req, previous)
+        elif kind is RequestKind.COLD:
+            plan = getattr(planner, "plan_cold", planner.plan)(req)
         else:
             plan = planner.plan(req)
         if kind is RequestKind.FIRST and plan.usable and hasattr(planner, "prepare_replans"):

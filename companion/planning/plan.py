@@ -61,7 +61,8 @@ class Plan:
     lower_bound_s: float
     paper_slots: int
     detail: str = ""
-    probes: tuple[tuple[int, bool], ...] = field(default=())
+    probes: tuple[tuple[int, int, bool], ...] = field(default=())  # (slots, slots per interval, verified)
+    kinematic_limit_s: float | None = None  # the obstacle-aware fastest flight from a start at rest
 
     @property
     def usable(self) -> bool:
@@ -93,4 +94,8 @@ class Plan:
             "solve_time_s": self.solve_time_s,
             "mission_time_s": self.mission_time_s,
             "lower_bound_s": self.lower_bound_s,
+            "kinematic_limit_s": self.kinematic_limit_s,
+            "search": [
+                {"horizon_s": k * tr.slot_s, "grid_s": g * tr.slot_s, "feasible": ok} for k, g, ok in self.probes
+            ],
         }

@@ -25,6 +25,7 @@ import numpy as np
 from companion.model.kinematics import Trajectory, rollout
 from companion.model.mission import Mission
 from companion.planning.corridor import InitialPath, initial_path
+from companion.planning.kinematic import kinematic_limit
 from companion.planning.obstacles import correct
 from companion.planning.plan import Plan, expected_bits, remaining_lower_bound_s
 from companion.planning.safety import violations
@@ -92,6 +93,7 @@ class CfcScaPlanner:
         warm_iterations: int = 1,
         initial: Callable[[PlanRequest], InitialPath] | None = None,
         wants_truth: bool = False,
+        fixed_horizon: bool = False,
     ) -> None:
         self.name = name
         self.mission = mission
@@ -100,6 +102,7 @@ class CfcScaPlanner:
         self.warm_iterations = warm_iterations
         self.initial = initial or cfc_initial_path
         self.wants_truth = wants_truth  # the oracle: the caller gives it the true motion
+        self.fixed_horizon = fixed_horizon  # the paper's protocol: K from the initial path, no time search
 
     # ---------------------------------------------------------------- helpers
     def problem(self, config: ScaConfig, intervals: int) -> ConvexSubproblem:
@@ -272,7 +275,7 @@ class CfcScaPlanner:
             n = math.ceil(n_hi * grow)
             att = self._probe(req, cfg, n, path_m, n, cfg.max_iterations, True)
             stats["iterations"] += att.iterations
-            stats["probes"].append((n * cfg.interval_slots, att.feasible))
+            stats["probes"].append((n * cfg.interval_slots, cfg.interval_slots, att.feasible))
             last = att
             if att.feasible:
                 best, best_n = att, n
@@ -280,18 +283,47 @@ class CfcScaPlanner:
         if best is None:
             assert last is not None
             return None, n_hi, last
-        lo, hi, size = n_lo, best_n, best_n
+        return self._bisect(req, cfg, best, best_n, n_lo, best_n, stats)
+
+    def _bisect(
+        self, req: PlanRequest, cfg: ScaConfig, best: _Attempt, hi: int, lo: int, size: int, stats: dict
+    ) -> tuple[_Attempt, int, _Attempt]:
+        """Smallest feasible number of intervals in (lo, hi], each probe re-timing the best plan so far."""
         while hi - lo > 1:
             mid = (lo + hi) // 2
             att = self._probe(req, cfg, mid, best.trajectory.position_m, size, cfg.max_iterations, True, False)
             stats["iterations"] += att.iterations
-            stats["probes"].append((mid * cfg.interval_slots, att.feasible))
+            stats["probes"].append((mid * cfg.interval_slots, cfg.interval_slots, att.feasible))
             log.debug("probe %d: %s after %d iterations %s", mid, att.feasible, att.iterations, att.reason)
             if att.feasible:
                 hi, best = mid, att
             else:
                 lo = mid
         return best, hi, best
+
+    def _kinematic_seed(self, req: PlanRequest, cfg: ScaConfig, n_hi: int, stats: dict) -> tuple[int, _Attempt] | None:
+        """Probe the obstacle-aware fastest path (from a start at rest) at its own duration.
+
+        Returns the number of intervals and the attempt when it verifies (every
+        node's data collected on the way), else None. A start that is moving, or a
+        fastest path no shorter than the initial path, is not probed.
+        """
+        if np.linalg.norm(req.start.velocity_m_s) > 1e-6 or np.linalg.norm(req.start.acceleration_m_s2) > 1e-6:
+            return None
+        limit = kinematic_limit(self.mission, req.start.position_m)
+        stats["kinematic_limit_s"] = limit.time_s
+        dt = self.mission.planner.slot_s
+        n_kin = intervals_for(limit.time_s, self.mission, cfg)
+        if n_kin >= n_hi:
+            return None
+        path = limit.position_at(np.arange(round(limit.time_s / dt) + 1) * dt)
+        for n in (n_kin, n_kin + 1):
+            att = self._probe(req, cfg, n, path, n, cfg.max_iterations, True)
+            stats["iterations"] += att.iterations
+            stats["probes"].append((n * cfg.interval_slots, cfg.interval_slots, att.feasible))
+            if att.feasible:
+                return n, att
+        return None
 
     def _result(
         self,
@@ -318,11 +350,16 @@ class CfcScaPlanner:
             paper_slots=paper_slots,
             detail=detail,
             probes=tuple(stats["probes"]),
+            kinematic_limit_s=stats.get("kinematic_limit_s"),
         )
 
     # ------------------------------------------------------------------- API
     def plan(self, req: PlanRequest) -> Plan:
         return self._plan(req, refine=True)
+
+    def plan_cold(self, req: PlanRequest) -> Plan:
+        """A cold replan in flight: the coarse search only (the fine grid takes seconds)."""
+        return self._plan(req, refine=False)
 
     def _plan(self, req: PlanRequest, refine: bool) -> Plan:
         t_start = time.perf_counter()
@@ -333,16 +370,27 @@ class CfcScaPlanner:
         stats: dict = {"iterations": 0, "probes": []}
         n_hi = intervals_for(paper_slots * dt, self.mission, cfg)
         n_lo = max(0, math.floor(remaining_lower_bound_s(req) / (cfg.interval_slots * dt)) - 1)
-        best, best_n, last = self._search(req, cfg, path.position_m, n_hi, n_lo, stats)
+        seeded = None if self.fixed_horizon else self._kinematic_seed(req, cfg, n_hi, stats)
+        if self.fixed_horizon:  # §3–4 of the paper: the SCA at the initial path's K
+            att = self._probe(req, cfg, n_hi, path.position_m, n_hi, cfg.max_iterations, False)
+            stats["iterations"] += att.iterations
+            stats["probes"].append((n_hi * cfg.interval_slots, cfg.interval_slots, att.feasible))
+            best, best_n, last = (att if att.feasible else None), n_hi, att
+        elif seeded is not None:  # the fastest path already collects the data: search below it only
+            n_kin, att = seeded
+            best, best_n, last = self._bisect(req, cfg, att, n_kin, n_lo, n_kin, stats)
+        else:
+            best, best_n, last = self._search(req, cfg, path.position_m, n_hi, n_lo, stats)
         if best is None:
             log.warning("%s: no feasible plan (%s)", self.name, last.reason)
             return self._result(
                 req, last, SolveStatus.FAILED, t_start, stats, path.position_m, paper_slots, last.reason
             )
-        polish = self._probe(req, cfg, best_n, best.trajectory.position_m, n_hi, cfg.max_iterations, False)
-        stats["iterations"] += polish.iterations
-        if polish.feasible:
-            best = polish
+        if not self.fixed_horizon:
+            polish = self._probe(req, cfg, best_n, best.trajectory.position_m, n_hi, cfg.max_iterations, False)
+            stats["iterations"] += polish.iterations
+            if polish.feasible:
+                best = polish
         if self.fine is not None and refine:
             best = self._refine(req, best, best_n * cfg.interval_slots, cfg.interval_slots, stats)
         status = SolveStatus.OPTIMAL if best.converged else SolveStatus.FEASIBLE
@@ -356,15 +404,23 @@ class CfcScaPlanner:
         n_hi = slots // m
         att = self._probe(req, fine, n_hi, coarse.trajectory.position_m, n_hi, fine.max_iterations, False)
         stats["iterations"] += att.iterations
-        stats["probes"].append((n_hi * m, att.feasible))
+        stats["probes"].append((n_hi * m, m, att.feasible))
         if not att.feasible:
+            log.info(
+                "%s: the fine grid did not verify the coarse plan (%s); keeping the coarse one", self.name, att.reason
+            )
             return coarse
-        best, lo, hi = att, max(0, n_hi - step // m - 1), n_hi
+        # the coarse grid's margins make it conservative: search down to the kinematic limit, not just one interval
+        floor_s = remaining_lower_bound_s(req)
+        if np.linalg.norm(req.start.velocity_m_s) < 1e-6:
+            floor_s = kinematic_limit(self.mission, req.start.position_m).time_s
+        lo = max(0, min(n_hi - step // m - 1, math.floor(floor_s / (m * self.mission.planner.slot_s)) - 1))
+        best, hi = att, n_hi
         while hi - lo > 1:
             mid = (lo + hi) // 2
             a = self._probe(req, fine, mid, best.trajectory.position_m, n_hi, fine.max_iterations, False)
             stats["iterations"] += a.iterations
-            stats["probes"].append((mid * m, a.feasible))
+            stats["probes"].append((mid * m, m, a.feasible))
             if a.feasible:
                 hi, best = mid, a
             else:
@@ -392,11 +448,11 @@ class CfcScaPlanner:
         for k, t in enumerate(elapsed + np.arange(prob.n + 1) * prob.h_s):
             s = previous.trajectory.sample(t)
             states[k] = np.concatenate([s.position_m, s.velocity_m_s, s.acceleration_m_s2])
-        stats: dict = {"iterations": 0, "probes": [(active * cfg.interval_slots, False)]}
+        stats: dict = {"iterations": 0, "probes": [(active * cfg.interval_slots, cfg.interval_slots, False)]}
         att = self._sca(req, prob, active, ref, prob.guess(states, np.zeros((prob.n, 3))), self.warm_iterations, True)
         stats["iterations"] = att.iterations
         if att.feasible:
-            stats["probes"] = [(active * cfg.interval_slots, True)]
+            stats["probes"] = [(active * cfg.interval_slots, cfg.interval_slots, True)]
             return self._result(
                 req, att, SolveStatus.FEASIBLE, t_start, stats, previous.initial_path_m, previous.paper_slots, "warm"
             )
@@ -468,7 +524,7 @@ def fallback(previous: Plan, req: PlanRequest, solve_time_s: float, why: str) ->
     )
 
 
-PLANNERS = ("cfc-sca", "cfc-sca-fast", "astar-sca", "dwa", "oracle")
+PLANNERS = ("cfc-sca", "cfc-sca-fast", "astar-sca", "dwa", "oracle", "cfc-sca-paper", "astar-sca-paper")
 
 #: The coarse grid: 1 s intervals checked at ends and midpoints. Margins cover
 #: what can happen between check points: speed a·h/16, chord sagitta, the
@@ -499,6 +555,12 @@ def make_planner(name: str, mission: Mission) -> Planner:
         from companion.planning.astar import astar_initial_path
 
         return CfcScaPlanner(mission, name, FAST_GRID, initial=astar_initial_path)
+    if name == "cfc-sca-paper":  # the paper's protocol: K fixed from the CFC initial path
+        return CfcScaPlanner(mission, name, FAST_GRID, fixed_horizon=True)
+    if name == "astar-sca-paper":  # the paper's A* baseline: K fixed from the A* initial path
+        from companion.planning.astar import astar_initial_path
+
+        return CfcScaPlanner(mission, name, FAST_GRID, initial=astar_initial_path, fixed_horizon=True)
     if name == "dwa":
         from companion.planning.dwa import DwaPlanner
 

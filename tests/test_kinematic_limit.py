@@ -1,0 +1,33 @@
+"""The obstacle-aware kinematic limit (the search is measured against it in test_planners)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from conftest import MISSIONS
+
+from companion.model.kinematics import rest_to_rest_time_s
+from companion.model.mission import Mission
+from companion.planning.kinematic import kinematic_limit
+
+
+def test_without_obstacles_the_limit_is_the_straight_line_time() -> None:
+    mission = dataclasses.replace(Mission.from_file(MISSIONS / "reference.toml"), obstacles=())
+    limit = kinematic_limit(mission)
+    u = mission.uav
+    straight = rest_to_rest_time_s(float(np.linalg.norm(np.subtract(u.end_m, u.start_m))), 25.0, 5.0)
+    assert limit.time_s == pytest.approx(straight, rel=0.01)
+
+
+def test_the_limit_goes_around_the_obstacles_within_the_limits() -> None:
+    mission = Mission.from_file(MISSIONS / "reference.toml")
+    limit = kinematic_limit(mission)
+    assert limit.straight_line_s < limit.time_s < 1.05 * limit.straight_line_s
+    p = limit.position_at(np.linspace(0.0, limit.time_s, 400))
+    for ob in mission.obstacles:  # independent of the solver: sampled clearance of the returned path
+        d = np.linalg.norm(p[:, :2] - np.asarray(ob.center_m), axis=1)
+        assert d.min() >= ob.radius_m + mission.planner.safe_distance_m - 0.5
+    step = np.linalg.norm(np.diff(limit.path_m, axis=0), axis=1) / (limit.time_s / (len(limit.path_m) - 1))
+    assert step.max() <= mission.uav.max_speed_m_s * 1.001
