@@ -20,6 +20,7 @@ from companion.flight.executor import Latency
 from companion.model.mission import Mission
 from companion.planning.corridor import boundary_at_altitude
 from companion.planning.scene import PlanRequest
+from sim.claims import PAPER_TIMES_S, claims, times
 from sim.evaluate import Run, fly
 from sim.world import World
 
@@ -29,6 +30,8 @@ COLORS = {
     "astar-sca": "tab:blue",
     "dwa": "tab:green",
     "oracle": "tab:purple",
+    "cfc-sca-paper": "tab:orange",
+    "astar-sca-paper": "tab:cyan",
 }
 
 
@@ -256,68 +259,13 @@ def run(
     return 0 if all(r.summary["completed"] for r in runs) else 1
 
 
-#: What the paper reports (§4.2, read off Figs. 5 and 8): mission time per planner and node power.
-PAPER_TIMES_S = {
-    100.0: {"cfc-sca": 50.0, "dwa": 50.0, "astar-sca": 200.0},
-    200.0: {"cfc-sca": 60.0, "dwa": 60.0, "astar-sca": 60.0},
-    500.0: {"cfc-sca": 50.0, "dwa": 50.0, "astar-sca": 50.0},
-}
-
-
-def _t(by: dict, planner: str, power: float) -> float | None:
-    r = by.get((planner, power))
-    return r.summary.get("mission_time_s") if r else None
-
-
-def _discussion(by: dict, powers: list[float]) -> list[str]:
-    """Where this implementation agrees with the paper and where not (numbers from this run)."""
-
-    def fmt(x: float | None) -> str:
-        return f"{x:.1f} s" if x else "failed"
-
-    cfc = {w: _t(by, "cfc-sca", w) for w in powers}
-    astar = {w: _t(by, "astar-sca", w) for w in powers}
-    dwa = {w: _t(by, "dwa", w) for w in powers}
-    oracle = {w: _t(by, "oracle", w) for w in powers}
-    bound = next(iter(by.values())).summary["lower_bound_s"]
-    out = ["### Where this agrees with the paper, and where it does not", ""]
-    out.append(
-        f"- **CFC-SCA is near the kinematic limit at every power** ({', '.join(fmt(cfc[w]) for w in powers)} against "
-        f"a {bound:.1f} s straight-line bound), in line with the paper's ≈50 s. Agrees."
-    )
-    out.append(
-        rf"- **A\*-initialised SCA is not slower here** ({', '.join(fmt(astar[w]) for w in powers)}), where the paper "
-        r"reports ≈200 s at 100 mW. Disagrees, and we know why: the paper's A\* baseline keeps the K of its initial "
-        r"path (the A\* path with dwell points inserted at the threshold rate), so its time is set by that "
-        "initialisation. Here every SCA planner runs the same minimum-time search over K and each probe re-times the "
-        r"best plan so far, so the initial path only changes where the search starts; from the A\* start it reaches "
-        "the same fast pass through the corridor. The paper's point — SCA is sensitive to its initial path — shows "
-        "up here as solve effort, not as mission time."
-    )
-    out.append(
-        f"- **DWA collects the data but flies slower** ({', '.join(fmt(dwa[w]) for w in powers)}, about 1.5 × the "
-        "bound) where the paper has it level with CFC-SCA at ≈50–60 s. Our DWA looks 3 s ahead with a jerk-limited "
-        "window and a stopping-velocity field; it weaves and keeps a margin from obstacles, which costs time. The "
-        "paper gives no horizon, window or weights to reproduce its DWA exactly. It agrees with the paper that DWA "
-        "spends by far the most energy (see below)."
-    )
-    out.append(
-        "- **200 mW is not slower than 100 mW here.** The paper's ≈60 s for every planner at 200 mW is more than "
-        "its ≈50 s at 100 and 500 mW, which a stronger node cannot cause with everything else equal; here the "
-        f"SCA planners take {fmt(cfc.get(200.0))} (CFC) at 200 mW. We do not reproduce that dip."
-    )
-    out.append(
-        f"- **The oracle bounds what prediction costs** ({', '.join(fmt(oracle[w]) for w in powers)}): the online "
-        "planner, which only sees noisy 2 Hz reports through its Kalman tracks, is within about a second of it. The "
-        "minimum-time search is local (bisection on a 1 s grid, each probe an SCA run from the best plan so far), "
-        "so the oracle is not always the lower of the two."
-    )
-    out.append("")
-    return out
+def _paper_time(planner: str, power: float) -> float | None:
+    base = planner.removesuffix("-paper").removesuffix("-fast")
+    return PAPER_TIMES_S.get(power, {}).get(base)
 
 
 def write_docs(mission: Mission, runs: list[Run], figs: list[Path], md_path: Path, command: str) -> None:
-    """docs/results.md: the table, the figures, and the comparison with the paper."""
+    """The Markdown report: the table, the paper's numbers beside ours, computed claims, the figures."""
     md_path.parent.mkdir(parents=True, exist_ok=True)
     fig_dir = md_path.parent / "figures" / mission.name
     fig_dir.mkdir(parents=True, exist_ok=True)
@@ -326,50 +274,49 @@ def write_docs(mission: Mission, runs: list[Run], figs: list[Path], md_path: Pat
         target = fig_dir / f.name
         target.write_bytes(f.read_bytes())
         rel.append(target.relative_to(md_path.parent))
-    by = {(r.planner, r.node_power_mw): r for r in runs if r.seed == min(x.seed for x in runs)}
-    planners = list(dict.fromkeys(r.planner for r in runs))
-    powers = sorted({r.node_power_mw for r in runs})
+    results = results_json(mission, runs)
+    t = times(results)
+    planners = list(dict.fromkeys(p for p, _ in t))
+    powers = sorted({w for _, w in t})
     lines = [
         f"# Results: {mission.name} mission",
         "",
         f"Generated by `{command}`.",
         "",
-        "Every run flies the companion's loop (tracking from noisy reports, replanning every "
-        f"{mission.planner.replan_period_s:g} s, hand-over, safety gate) against the simulator's physics, "
-        "world and fading radio on a virtual clock; `oracle` is given the true motion. "
-        "Data delivered is the simulator's radio count; clearance is the margin beyond "
-        "radius + safe distance (negative = incursion).",
+        "Every run flies the companion's own flight loop (`companion.flight.loop.FlightLoop`: tracking from noisy "
+        f"reports, replanning every {mission.planner.replan_period_s:g} s with lead times that follow the measured "
+        "solve latency, late plans re-anchored, the safety gate, completion on telemetry) against the simulator's "
+        "autopilot, physics, world and fading radio on a virtual clock, take-off included. "
+        f"Latency mode: `{results['latency']}` (a plan reaches the loop at its submit time plus its "
+        "solve time). `oracle` is given the true motion. `*-paper` planners keep the paper's protocol (K fixed "
+        "from the initial path, §3–4); the others search for the minimum time. Data delivered is the simulator's "
+        "radio count; clearance is the margin beyond radius + safe distance (negative = incursion).",
         "",
         table(runs),
         "",
     ]
-    if mission.name == "reference":
+    if any(_paper_time(p, w) for p in planners for w in powers):
         lines += [
             "## Against the paper",
             "",
             "| node power | planner | paper (≈, Fig. 5) | here | here / lower bound |",
             "|---|---|---|---|---|",
         ]
+        bound = runs[0].summary["lower_bound_s"]
         for power in powers:
             for planner in planners:
-                r = by.get((planner, power))
-                paper = PAPER_TIMES_S.get(power, {}).get("cfc-sca" if planner.startswith("cfc") else planner)
-                mt = r.summary.get("mission_time_s") if r else None
-                paper_s = f"{paper:.0f} s" if paper else "—"
-                here = f"{mt:.1f} s" if mt else "failed"
-                ratio = f"{mt / r.summary['lower_bound_s']:.2f}" if mt and r else "—"
-                lines.append(f"| {power:g} mW | {planner} | {paper_s} | {here} | {ratio} |")
+                paper = _paper_time(planner, power)
+                mt = t.get((planner, power))
+                lines.append(
+                    f"| {power:g} mW | {planner} | {f'{paper:.0f} s' if paper else '—'} | "
+                    f"{f'{mt:.1f} s' if mt else 'not completed'} | {f'{mt / bound:.2f}' if mt else '—'} |"
+                )
         lines.append("")
-        energy = {
-            p: np.mean([by[(p, w)].summary.get("energy") or np.nan for w in powers if (p, w) in by]) for p in planners
-        }
-        most = max(energy, key=lambda p: energy[p])
-        lines += _discussion(by, powers)
-        lines += [
-            f"Most energy (mean ∫|a|dt over the powers): **{most}** "
-            f"({', '.join(f'{p} {e:.0f}' for p, e in energy.items())}); the paper finds DWA the most.",
-            "",
-        ]
+    found = claims(results)
+    if found:
+        lines += ["## What the numbers say", "", "Each line is computed from the table above (`sim/claims.py`).", ""]
+        lines += [c.markdown() for c in found]
+        lines.append("")
     for path in rel:
         lines += [f"![{path.stem}]({path.as_posix()})", ""]
     md_path.write_text("\n".join(lines) + "\n")

@@ -178,6 +178,45 @@ def build_legs(req: PlanRequest) -> tuple[list[Leg], tuple[int, ...]]:
     return legs, order
 
 
+def direct_legs(req: PlanRequest) -> tuple[list[Leg], tuple[int, ...]]:
+    """The "low and early" path: straight to above each node at the floor, dwell there, then on.
+
+    The dwell lasts the node's remaining data at the expected rate on arrival
+    (with a 30 % margin; at the threshold rate where that rate does not clear it).
+    It serves the nodes whose corridor is low and closing, which the corridor
+    path of Algorithm 1 (collection timed at the threshold rate) reaches too late.
+    """
+    mission = req.mission
+    dt = mission.planner.slot_s
+    u = mission.uav
+    here = np.asarray(req.start.position_m, dtype=float)
+    end = np.asarray(u.end_m, dtype=float)
+    _, order = build_legs(req)
+    legs: list[Leg] = []
+    t_here = req.t0_s
+    for n in order:
+        t_arr = t_here
+        for _ in range(3):
+            w = req.node_positions_m(np.array([t_arr]))[0, n].copy()
+            w[2] = u.min_alt_m + 1.0
+            t_arr = t_here + rest_to_rest_time_s(float(np.linalg.norm(w - here)), u.max_speed_m_s, u.max_accel_m_s2)
+        rate = float(corridor_rate_bps(req, n, w, t_arr)[0])
+        rate = rate if rate >= req.channel.min_rate_bps else req.channel.min_rate_bps
+        k_dwell = max(1, math.ceil(1.3 * req.remaining_bits[n] / (rate * dt)))
+        legs.append(Leg(LegKind.TRANSIT, np.array([here, w]), transit_slots(float(np.linalg.norm(w - here)), req)))
+        legs.append(Leg(LegKind.COLLECT, np.array([w, w]), k_dwell, n))
+        t_here = t_arr + k_dwell * dt
+        here = w
+    legs.append(Leg(LegKind.TRANSIT, np.array([here, end]), transit_slots(float(np.linalg.norm(end - here)), req)))
+    return legs, order
+
+
+def direct_initial_path(req: PlanRequest) -> InitialPath:
+    """The "low and early" path of :func:`direct_legs` (not corrected for obstacles)."""
+    legs, order = direct_legs(req)
+    return InitialPath(tuple(legs), densify(legs, req), req.mission.planner.slot_s, order)
+
+
 def densify(legs: list[Leg], req: PlanRequest) -> np.ndarray:
     """Positions (K+1, 3) at every slot: trapezoid on transit legs, uniform on collection."""
     u, dt = req.mission.uav, req.mission.planner.slot_s

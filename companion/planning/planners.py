@@ -24,7 +24,8 @@ import numpy as np
 
 from companion.model.kinematics import Trajectory, rollout
 from companion.model.mission import Mission
-from companion.planning.corridor import InitialPath, initial_path
+from companion.planning.corridor import InitialPath, direct_initial_path, initial_path
+from companion.planning.feasibility import infeasible_reasons
 from companion.planning.kinematic import kinematic_limit
 from companion.planning.obstacles import correct
 from companion.planning.plan import Plan, expected_bits, remaining_lower_bound_s
@@ -42,6 +43,12 @@ from companion.planning.sca import (
 from companion.planning.scene import PlanRequest
 
 log = logging.getLogger(__name__)
+
+
+#: Every this many warm replans, one first tries to arrive one interval earlier.
+SHORTEN_EVERY = 5
+#: How far ahead a failed plan looks for evidence that the mission cannot be done (the companion's time limit).
+FEASIBILITY_HORIZON_S = 600.0
 
 
 class PlannerError(RuntimeError):
@@ -103,6 +110,7 @@ class CfcScaPlanner:
         self.initial = initial or cfc_initial_path
         self.wants_truth = wants_truth  # the oracle: the caller gives it the true motion
         self.fixed_horizon = fixed_horizon  # the paper's protocol: K from the initial path, no time search
+        self._warm_count = 0
 
     # ---------------------------------------------------------------- helpers
     def problem(self, config: ScaConfig, intervals: int) -> ConvexSubproblem:
@@ -381,11 +389,17 @@ class CfcScaPlanner:
             best, best_n, last = self._bisect(req, cfg, att, n_kin, n_lo, n_kin, stats)
         else:
             best, best_n, last = self._search(req, cfg, path.position_m, n_hi, n_lo, stats)
+            if best is None and self.initial is cfc_initial_path:  # a low, closing corridor: go there first
+                direct = correct(direct_initial_path(req), req)
+                n_direct = intervals_for(direct.slots * dt, self.mission, cfg)
+                best, best_n, last = self._search(req, cfg, direct.position_m, n_direct, n_lo, stats)
+                if best is not None:
+                    path, n_hi = direct, max(n_hi, n_direct)
         if best is None:
-            log.warning("%s: no feasible plan (%s)", self.name, last.reason)
-            return self._result(
-                req, last, SolveStatus.FAILED, t_start, stats, path.position_m, paper_slots, last.reason
-            )
+            why = infeasible_reasons(req, FEASIBILITY_HORIZON_S)  # evidence, when the mission cannot be done
+            detail = "infeasible: " + "; ".join(why) if why else last.reason
+            log.warning("%s: no feasible plan (%s)", self.name, detail)
+            return self._result(req, last, SolveStatus.FAILED, t_start, stats, path.position_m, paper_slots, detail)
         if not self.fixed_horizon:
             polish = self._probe(req, cfg, best_n, best.trajectory.position_m, n_hi, cfg.max_iterations, False)
             stats["iterations"] += polish.iterations
@@ -439,23 +453,22 @@ class CfcScaPlanner:
         cfg = self.coarse
         elapsed = req.t0_s - previous.t0_s
         remaining_s = previous.trajectory.duration_s - elapsed
-        active = max(1, intervals_for(max(remaining_s, 0.0), self.mission, cfg))
-        prob = self.problem(cfg, active)
-        t_prev = elapsed + prob.point_times_s()
-        ref = np.array([previous.trajectory.sample(t).position_m for t in t_prev])
-        ref[prob.point_times_s() > active * prob.h_s + 1e-9] = np.asarray(self.mission.uav.end_m)
-        states = np.zeros((prob.n + 1, 9))
-        for k, t in enumerate(elapsed + np.arange(prob.n + 1) * prob.h_s):
-            s = previous.trajectory.sample(t)
-            states[k] = np.concatenate([s.position_m, s.velocity_m_s, s.acceleration_m_s2])
-        stats: dict = {"iterations": 0, "probes": [(active * cfg.interval_slots, cfg.interval_slots, False)]}
-        att = self._sca(req, prob, active, ref, prob.guess(states, np.zeros((prob.n, 3))), self.warm_iterations, True)
-        stats["iterations"] = att.iterations
-        if att.feasible:
-            stats["probes"] = [(active * cfg.interval_slots, cfg.interval_slots, True)]
-            return self._result(
-                req, att, SolveStatus.FEASIBLE, t_start, stats, previous.initial_path_m, previous.paper_slots, "warm"
-            )
+        keep = max(1, intervals_for(max(remaining_s, 0.0), self.mission, cfg))
+        self._warm_count += 1
+        # keep the arrival; every SHORTEN_EVERY-th replan first tries one interval less (the arrival may
+        # move earlier); one more interval, with a full SCA, if keeping it does not verify
+        sizes = ([keep - 1] if keep > 1 and self._warm_count % SHORTEN_EVERY == 0 else []) + [keep, keep + 1]
+        stats: dict = {"iterations": 0, "probes": []}
+        att: _Attempt | None = None
+        for active in sizes:
+            iterations = self.warm_iterations if active <= keep else cfg.max_iterations
+            att = self._warm(req, previous, elapsed, active, iterations)
+            stats["iterations"] += att.iterations
+            stats["probes"].append((active * cfg.interval_slots, cfg.interval_slots, att.feasible))
+            if att.feasible:
+                path, k = previous.initial_path_m, previous.paper_slots
+                return self._result(req, att, SolveStatus.FEASIBLE, t_start, stats, path, k, "warm")
+        assert att is not None
         log.info("%s: warm replan not verified (%s)", self.name, att.reason)
         return self._result(
             req,
@@ -467,6 +480,21 @@ class CfcScaPlanner:
             previous.paper_slots,
             f"warm replan not verified: {att.reason}",
         )
+
+    def _warm(self, req: PlanRequest, previous: Plan, elapsed: float, active: int, iterations: int) -> _Attempt:
+        """``iterations`` SCA steps at ``active`` intervals from the previous plan shifted by ``elapsed``."""
+        prob = self.problem(self.coarse, active)
+        horizon = active * prob.h_s
+        factor = max(previous.trajectory.duration_s - elapsed, 0.0) / horizon  # re-time the rest to the horizon
+        t_prev = elapsed + prob.point_times_s() * factor
+        ref = np.array([previous.trajectory.sample(t).position_m for t in t_prev])
+        ref[prob.point_times_s() > horizon + 1e-9] = np.asarray(self.mission.uav.end_m)
+        states = np.zeros((prob.n + 1, 9))
+        for k, t in enumerate(elapsed + np.arange(prob.n + 1) * prob.h_s):
+            st = previous.trajectory.sample(t)
+            states[k] = np.concatenate([st.position_m, st.velocity_m_s, st.acceleration_m_s2])
+        guess = prob.guess(states, np.zeros((prob.n, 3)))
+        return self._sca(req, prob, active, ref, guess, iterations, True)
 
 
 def cfc_initial_path(req: PlanRequest) -> InitialPath:
