@@ -99,6 +99,7 @@ def test_late_replans_are_reanchored_and_the_lead_follows_latency() -> None:
     assert s["replans_late"] >= 1 and s["replans_reanchored"] == s["replans_late"]
     # once the loop has seen the latency, requests lead by enough: few of the replans are late
     assert s["replans_late"] <= 3 and s["replans_adopted"] >= 20
+    assert s["setpoint_max_jump_m"] < 0.5  # re-anchored plans join the stream, no jump
 
 
 def test_a_headwind_is_corrected_by_replanning_from_the_measured_state() -> None:
@@ -110,3 +111,5 @@ def test_a_headwind_is_corrected_by_replanning_from_the_measured_state() -> None
     assert s["replans_from_measured"] >= 1
     calm = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC).summary
     assert calm["replans_from_measured"] == 0
+    assert calm["setpoint_max_jump_m"] < 0.5  # every adopted plan joins the stream where it is
+    assert s["setpoint_max_jump_m"] > calm["setpoint_max_jump_m"]  # the windy flight's setpoints moved to the vehicle

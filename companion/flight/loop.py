@@ -98,6 +98,7 @@ class LoopConfig:
     tracking_error_m: float = 3.0
     tracking_error_m_s: float = 2.0
     late_tolerance_s: float = 0.05
+    join_tolerance_m: float = 0.5
 
     def __post_init__(self) -> None:
         for name in ("setpoint_hz", "handover_s", "first_plan_lead_s", "cold_lead_s", "max_lead_s", "status_hz"):
@@ -163,6 +164,7 @@ class Stats:
     first_plan_s: float | None = None
     mission_start_s: float | None = None
     completed_s: float | None = None
+    setpoint_max_jump_m: float = 0.0
 
 
 class FlightLoop:
@@ -192,7 +194,8 @@ class FlightLoop:
         self.phase = Phase.WAIT_LINK
         self.exit: ExitReason | None = None
         self.plan: Plan | None = None
-        self.next_plan: Plan | None = None
+        self.next_plans: list[Plan] = []  # adopted, waiting for their t0, in order of t0
+        self._from_measured: set[int] = set()  # requests that start from the vehicle, not from a plan
         self.stats = Stats()
         self._started = False
         self._phase_since: float | None = None
@@ -202,10 +205,13 @@ class FlightLoop:
         self._next_status = 0.0
         self._next_replan = math.inf
         self._pending_first = False
+        self._next_first = -math.inf
+        self.infeasible: str | None = None  # the planner's evidence, when it showed the mission cannot be done
         self._hold_m: np.ndarray | None = None
         self._end_reason: ExitReason | None = None
         self._last_report_s = -math.inf
         self._request_report_s = -math.inf
+        self._last_setpoint: tuple[np.ndarray, np.ndarray, float] | None = None
         self._pending_anchor: Plan | None = None  # a late plan to warm-start the next request from
 
     # -------------------------------------------------------------- helpers
@@ -259,8 +265,8 @@ class FlightLoop:
         if now < self._next_setpoint:
             return
         self._next_setpoint = max(self._next_setpoint + 1.0 / self.cfg.setpoint_hz, now)
-        if self.next_plan is not None and now >= self.next_plan.t0_s:
-            self.plan, self.next_plan = self.next_plan, None
+        while self.next_plans and now >= self.next_plans[0].t0_s:
+            self.plan = self.next_plans.pop(0)
         plan = self.plan
         if plan is not None and now >= plan.t0_s:
             s = plan.trajectory.sample(now - plan.t0_s)
@@ -269,12 +275,19 @@ class FlightLoop:
             p = self._hold_m if self._hold_m is not None else np.asarray(self.mission.uav.start_m)
             v = a = np.zeros(3)
         self.link.setpoint(p, v, a, int((now % 4e6) * 1000))
+        if self._last_setpoint is not None:  # how far the setpoint moved beyond what its velocity explains
+            p0, v0, t_prev = self._last_setpoint
+            dt = now - t_prev
+            jump = float(np.linalg.norm(p - (p0 + 0.5 * (v0 + v) * dt)))
+            self.stats.setpoint_max_jump_m = max(self.stats.setpoint_max_jump_m, jump)
+        self._last_setpoint = (np.asarray(p, float), np.asarray(v, float), now)
         self.stats.setpoint_times.append(now)
 
     def _plan_at(self, t: float) -> Plan | None:
         """The plan the stream follows at time t (the pending one once its start has come)."""
-        if self.next_plan is not None and self.next_plan.t0_s <= t:
-            return self.next_plan
+        for plan in reversed(self.next_plans):
+            if plan.t0_s <= t:
+                return plan
         return self.plan
 
     # ---------------------------------------------------------------- plans
@@ -298,6 +311,13 @@ class FlightLoop:
             self.sink("event", text=f"{kind.value} plan dropped ({why})", level="WARN")
             if kind is RequestKind.FIRST:
                 self._pending_first = False
+                self._next_first = now + self.mission.planner.replan_period_s  # retry, not at every tick
+                if plan is not None and plan.detail.startswith("infeasible"):
+                    # the planner showed the mission cannot be done: say why, hold and land
+                    self.sink("event", text=f"mission infeasible: {plan.detail}", level="WARN")
+                    self.infeasible = plan.detail
+                    self._end_reason = ExitReason.PLANNING_FAILED
+                    self._set_phase(Phase.HOLD, now)
             elif kind is RequestKind.WARM and plan is not None and self.plan is not None:
                 self._submit(RequestKind.COLD, now, None)  # the warm start failed: plan from scratch now
             return
@@ -323,10 +343,25 @@ class FlightLoop:
                 self._pending_anchor = plan
                 self._submit(RequestKind.WARM, now, plan)
                 return
+        if self.plan is not None and id(req) not in self._from_measured:
+            # the stream switches at the plan's t0; it must join what the stream will fly there
+            here = self._plan_at(plan.t0_s)
+            assert here is not None
+            joint = here.trajectory.sample(plan.t0_s - here.t0_s).position_m
+            gap_m = float(np.linalg.norm(plan.trajectory.position_m[0] - joint))
+            if gap_m > self.cfg.join_tolerance_m:
+                self.stats.replans_rejected += 1
+                self.sink(
+                    "event", text=f"{kind.value} plan starts {gap_m:.1f} m off the stream, re-anchored", level="WARN"
+                )
+                self._pending_anchor = plan
+                self._submit(RequestKind.WARM, now, plan)
+                return
+        self._from_measured.discard(id(req))
         if self.plan is None:
             self.plan = plan
         else:
-            self.next_plan = plan  # the stream switches at its t0, where it joins the current plan
+            self.next_plans = [p for p in self.next_plans if p.t0_s < plan.t0_s] + [plan]
         self._pending_anchor = None
         self.stats.replans_adopted += 1
         if kind is not RequestKind.FIRST and self._request_report_s > -math.inf:
@@ -377,12 +412,16 @@ class FlightLoop:
         base = self._plan_at(t0)
         if base is None:
             return
+        measured_before = self.stats.replans_from_measured
         start = self._start_state(t0, now)
         self.stats.replans += 1
         self.stats.cold_replans += kind is RequestKind.COLD
         self._request_report_s = self._last_report_s
         self._next_replan = now + self.mission.planner.replan_period_s
-        self.executor.submit(kind, self._request(start, t0), previous, now)
+        req = self._request(start, t0)
+        if self.stats.replans_from_measured > measured_before:
+            self._from_measured.add(id(req))
+        self.executor.submit(kind, req, previous, now)
 
     def _maybe_replan(self, now: float) -> None:
         if self.plan is None or self.executor.busy:
@@ -446,7 +485,7 @@ class FlightLoop:
             elif self._retry(now):
                 self.link.offboard()
         elif self.phase is Phase.FLY:
-            if self.plan is None and not self._pending_first and not self.executor.busy:
+            if self.plan is None and not self._pending_first and not self.executor.busy and now >= self._next_first:
                 start = KinematicState.at_rest(u.start_m)
                 self._pending_first = True
                 lead = self.lead_s(RequestKind.FIRST)
@@ -536,6 +575,7 @@ class FlightLoop:
         s = self.stats
         return {
             "exit": self.exit.value if self.exit else (self._end_reason.value if self._end_reason else None),
+            "infeasible": self.infeasible,
             "completed": (self.exit or self._end_reason) is ExitReason.COMPLETED,
             "mission_start_wall_s": s.mission_start_s,
             "completed_wall_s": s.completed_s,
@@ -552,6 +592,7 @@ class FlightLoop:
             "first_plan_s": s.first_plan_s,
             "setpoint_rate_hz": rate,
             "setpoint_max_gap_ms": float(gaps.max() * 1e3) if gaps.size else None,
+            "setpoint_max_jump_m": s.setpoint_max_jump_m,
             "setpoint_jitter_p99_ms": float(np.percentile(np.abs(gaps - 1.0 / self.cfg.setpoint_hz), 99) * 1e3)
             if gaps.size
             else None,

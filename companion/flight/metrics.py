@@ -97,11 +97,13 @@ def summarize(mission: Mission, truth: list[dict], companion: dict) -> dict[str,
         "replan_ms",
         "setpoint_rate_hz",
         "setpoint_max_gap_ms",
+        "setpoint_max_jump_m",
         "setpoint_jitter_p99_ms",
         "report_to_plan_ms_p95",
         "rejected_reports",
         "rejected_by_kind",
         "telemetry_samples",
+        "infeasible",
     ):
         out[key] = companion.get(key)
     delivered = all(out["bits_collected"][n.id] >= n.data_bits - 1e-6 for n in mission.nodes)

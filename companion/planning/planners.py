@@ -389,12 +389,22 @@ class CfcScaPlanner:
             best, best_n, last = self._bisect(req, cfg, att, n_kin, n_lo, n_kin, stats)
         else:
             best, best_n, last = self._search(req, cfg, path.position_m, n_hi, n_lo, stats)
-            if best is None and self.initial is cfc_initial_path:  # a low, closing corridor: go there first
+            if self.initial is cfc_initial_path:
+                # second seed, "low and early": straight to each node at the floor, dwell at the rate there.
+                # It serves low, closing corridors and heavy data, where Algorithm 1's collection timed at the
+                # threshold rate is too slow; searched only below the best plan so far.
                 direct = correct(direct_initial_path(req), req)
                 n_direct = intervals_for(direct.slots * dt, self.mission, cfg)
-                best, best_n, last = self._search(req, cfg, direct.position_m, n_direct, n_lo, stats)
-                if best is not None:
-                    path, n_hi = direct, max(n_hi, n_direct)
+                if best is None:
+                    best, best_n, last = self._search(req, cfg, direct.position_m, n_direct, n_lo, stats)
+                    n_hi = max(n_hi, n_direct)
+                elif min(n_direct, best_n - 1) > n_lo + 1:
+                    n_try = min(n_direct, best_n - 1)
+                    att = self._probe(req, cfg, n_try, direct.position_m, n_try, cfg.max_iterations, True)
+                    stats["iterations"] += att.iterations
+                    stats["probes"].append((n_try * cfg.interval_slots, cfg.interval_slots, att.feasible))
+                    if att.feasible:
+                        best, best_n, last = self._bisect(req, cfg, att, n_try, n_lo, n_try, stats)
         if best is None:
             why = infeasible_reasons(req, FEASIBILITY_HORIZON_S)  # evidence, when the mission cannot be done
             detail = "infeasible: " + "; ".join(why) if why else last.reason
@@ -424,11 +434,11 @@ class CfcScaPlanner:
                 "%s: the fine grid did not verify the coarse plan (%s); keeping the coarse one", self.name, att.reason
             )
             return coarse
-        # the coarse grid's margins make it conservative: search down to the kinematic limit, not just one interval
+        # the coarse grid's margins make it conservative: search two coarse intervals down (not below the limit)
         floor_s = remaining_lower_bound_s(req)
         if np.linalg.norm(req.start.velocity_m_s) < 1e-6:
             floor_s = kinematic_limit(self.mission, req.start.position_m).time_s
-        lo = max(0, min(n_hi - step // m - 1, math.floor(floor_s / (m * self.mission.planner.slot_s)) - 1))
+        lo = max(0, n_hi - 2 * step // m - 1, math.floor(floor_s / (m * self.mission.planner.slot_s)) - 1)
         best, hi = att, n_hi
         while hi - lo > 1:
             mid = (lo + hi) // 2
