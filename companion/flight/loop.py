@@ -76,8 +76,9 @@ class LoopConfig:
     """Timing of the loop; times in seconds of the loop's clock.
 
     ``handover_s`` is the least lead of a warm replan; the lead of each kind of
-    request is ``lead_margin`` × the largest recent latency of that kind (plus a
-    setpoint period), at least its configured minimum, at most ``max_lead_s``.
+    request is ``lead_margin`` × the 80th percentile of the last 20 latencies of
+    that kind (plus a setpoint period), at least its configured minimum, at most
+    ``max_lead_s``.
     ``tracking_error_m`` / ``tracking_error_m_s``: beyond these position /
     velocity errors between the vehicle and the plan, a replan starts from the
     vehicle's measured state instead of the plan's.
@@ -248,7 +249,8 @@ class FlightLoop:
         return violations(self.mission, plan.trajectory)
 
     def lead_s(self, kind: RequestKind) -> float:
-        """How far ahead a request of ``kind`` starts: its recent latency × margin, within bounds."""
+        """How far ahead a request of ``kind`` starts: its recent latency (80th percentile of the last 20) × margin,
+        within bounds."""
         floor = {
             RequestKind.FIRST: self.cfg.first_plan_lead_s,
             RequestKind.WARM: self.cfg.handover_s,
@@ -257,7 +259,8 @@ class FlightLoop:
         seen = self.stats.latency_s.get(kind.value, [])[-20:]
         if not seen:
             return floor
-        lead = self.cfg.lead_margin * max(seen) + 1.0 / self.cfg.setpoint_hz
+        # the 80th percentile: a rare slow solve is re-anchored (cheap) rather than delaying every replan
+        lead = self.cfg.lead_margin * float(np.percentile(seen, 80)) + 1.0 / self.cfg.setpoint_hz
         return float(min(max(floor, lead), self.cfg.max_lead_s))
 
     # --------------------------------------------------------------- stream
