@@ -86,7 +86,8 @@ def claims(results: dict[str, Any]) -> list[Claim]:
         if searched is None:
             continue
         pairs = [(w, t.get((paper_p, w)), t.get((searched, w))) for w in powers]
-        ok = all(a is not None and b is not None and b <= a + 1e-9 for _, a, b in pairs)
+        # a searched run that completes is no slower than a fixed-K run that does not
+        ok = all(b is not None and (a is None or b <= a + 1e-9) for _, a, b in pairs)
         detail = ", ".join(f"{w:g} mW {_fmt(a)} → {_fmt(b)}" for w, a, b in pairs)
         out.append(
             Claim(

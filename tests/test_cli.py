@@ -51,8 +51,11 @@ def test_plan_writes_the_design_json(tmp_path: Path) -> None:
     )
     assert proc.returncode == 0, proc.stderr
     assert "× lower bound" in proc.stdout and "n1:" in proc.stdout
+    assert "kinematic    limit" in proc.stdout and "search       " in proc.stdout
     plan = json.loads(out.read_text())
     assert PLAN_FIELDS <= set(plan)
+    assert plan["search"] and all({"horizon_s", "grid_s", "feasible"} <= set(p) for p in plan["search"])
+    assert plan["kinematic_limit_s"] <= plan["mission_time_s"]
     k = len(plan["jerk_m_s3"])
     assert len(plan["t_s"]) == len(plan["position_m"]) == k + 1
     assert plan["status"] in ("optimal", "feasible")

@@ -67,9 +67,11 @@ def verdict(key: str, rows: dict) -> bool | None:
         if any(x is None for x in seq):
             return False
         diffs = [b - a for a, b in itertools.pairwise(seq)]
+        if any(d > ROUNDING_S for d in diffs):
+            return False
         if any(abs(d) <= ROUNDING_S for d in diffs):
-            return None if any(d > 0 for d in diffs) else True
-        return all(d < 0 for d in diffs)
+            return None  # equal in the table: rounding cannot decide
+        return True
     if kind == "energy":
         by: dict[str, list[float]] = {}
         for (p, _), v in rows.items():
@@ -80,9 +82,9 @@ def verdict(key: str, rows: dict) -> bool | None:
         searched = subject if any(p == subject for p, _ in rows) else f"{subject}-fast"
         for w in powers:
             a, b = t.get((f"{subject}-paper", w)), t.get((searched, w))
-            if a is None or b is None:
+            if b is None:
                 return False
-            if b > a + ROUNDING_S:
+            if a is not None and b > a + ROUNDING_S:
                 return False
         return True
     if key == "paper:astar-slower":

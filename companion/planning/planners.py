@@ -471,8 +471,8 @@ class CfcScaPlanner:
         stats: dict = {"iterations": 0, "probes": []}
         att: _Attempt | None = None
         for active in sizes:
-            iterations = self.warm_iterations if active <= keep else cfg.max_iterations
-            att = self._warm(req, previous, elapsed, active, iterations)
+            iterations = self.warm_iterations if active <= keep else 2 * self.warm_iterations
+            att = self._warm(req, previous, elapsed, active, iterations, robust=active >= keep)
             stats["iterations"] += att.iterations
             stats["probes"].append((active * cfg.interval_slots, cfg.interval_slots, att.feasible))
             if att.feasible:
@@ -491,20 +491,26 @@ class CfcScaPlanner:
             f"warm replan not verified: {att.reason}",
         )
 
-    def _warm(self, req: PlanRequest, previous: Plan, elapsed: float, active: int, iterations: int) -> _Attempt:
-        """``iterations`` SCA steps at ``active`` intervals from the previous plan shifted by ``elapsed``."""
+    def _warm(
+        self, req: PlanRequest, previous: Plan, elapsed: float, active: int, iterations: int, robust: bool = True
+    ) -> _Attempt:
+        """``iterations`` SCA steps at ``active`` intervals from the previous plan shifted by ``elapsed``.
+
+        ``robust=False`` (an attempt to arrive earlier) gives up when the structured solver does, instead of
+        falling back to IPOPT: a horizon that is too short should fail fast."""
         prob = self.problem(self.coarse, active)
         horizon = active * prob.h_s
-        factor = max(previous.trajectory.duration_s - elapsed, 0.0) / horizon  # re-time the rest to the horizon
+        # the previous plan as it is; when asked to arrive earlier, its rest compressed onto the horizon
+        factor = max(1.0, (previous.trajectory.duration_s - elapsed) / horizon)
         t_prev = elapsed + prob.point_times_s() * factor
         ref = np.array([previous.trajectory.sample(t).position_m for t in t_prev])
         ref[prob.point_times_s() > horizon + 1e-9] = np.asarray(self.mission.uav.end_m)
         states = np.zeros((prob.n + 1, 9))
-        for k, t in enumerate(elapsed + np.arange(prob.n + 1) * prob.h_s):
-            st = previous.trajectory.sample(t)
-            states[k] = np.concatenate([st.position_m, st.velocity_m_s, st.acceleration_m_s2])
+        for k, t in enumerate(np.arange(prob.n + 1) * prob.h_s):
+            st = previous.trajectory.sample(elapsed + t * factor)
+            states[k] = np.concatenate([st.position_m, st.velocity_m_s * factor, st.acceleration_m_s2 * factor**2])
         guess = prob.guess(states, np.zeros((prob.n, 3)))
-        return self._sca(req, prob, active, ref, guess, iterations, True)
+        return self._sca(req, prob, active, ref, guess, iterations, True, robust)
 
 
 def cfc_initial_path(req: PlanRequest) -> InitialPath:
