@@ -168,6 +168,12 @@ class Stats:
     setpoint_max_jump_m: float = 0.0
 
 
+def _within(vector: np.ndarray, limit: float) -> np.ndarray:
+    """``vector`` scaled down to Euclidean norm ``limit`` if it is longer."""
+    norm = float(np.linalg.norm(vector))
+    return vector * (limit / norm) if norm > limit else vector
+
+
 class FlightLoop:
     def __init__(
         self,
@@ -196,7 +202,7 @@ class FlightLoop:
         self.exit: ExitReason | None = None
         self.plan: Plan | None = None
         self.next_plans: list[Plan] = []  # adopted, waiting for their t0, in order of t0
-        self._from_measured: set[int] = set()  # requests that start from the vehicle, not from a plan
+        self._measured_request: PlanRequest | None = None  # the request in flight, if it starts from the vehicle
         self.stats = Stats()
         self._started = False
         self._phase_since: float | None = None
@@ -342,11 +348,9 @@ class FlightLoop:
             else:
                 # the vehicle has flown past the plan's start: re-anchor it onto the current plan
                 self.stats.replans_reanchored += 1
-                self.sink("event", text=f"{kind.value} plan late by {late_s:.2f} s, re-anchored", level="WARN")
-                self._pending_anchor = plan
-                self._submit(RequestKind.WARM, now, plan)
+                self._reanchor(plan, now, f"{kind.value} plan late by {late_s:.2f} s, re-anchored")
                 return
-        if self.plan is not None and id(req) not in self._from_measured:
+        if self.plan is not None and req is not self._measured_request:
             # the stream switches at the plan's t0; it must join what the stream will fly there
             here = self._plan_at(plan.t0_s)
             assert here is not None
@@ -354,13 +358,8 @@ class FlightLoop:
             gap_m = float(np.linalg.norm(plan.trajectory.position_m[0] - joint))
             if gap_m > self.cfg.join_tolerance_m:
                 self.stats.replans_rejected += 1
-                self.sink(
-                    "event", text=f"{kind.value} plan starts {gap_m:.1f} m off the stream, re-anchored", level="WARN"
-                )
-                self._pending_anchor = plan
-                self._submit(RequestKind.WARM, now, plan)
+                self._reanchor(plan, now, f"{kind.value} plan starts {gap_m:.1f} m off the stream, re-anchored")
                 return
-        self._from_measured.discard(id(req))
         if self.plan is None:
             self.plan = plan
         else:
@@ -377,20 +376,25 @@ class FlightLoop:
         left = plan.trajectory.duration_s
         self.sink("event", text=f"{kind.value} plan adopted: {left:.1f} s to go, {plan.status.value}")
 
-    def _start_state(self, t0: float, now: float) -> KinematicState:
-        """The plan's state at t0, or the vehicle's measured state carried to t0 when tracking is poor."""
-        base = self._plan_at(t0)
-        assert base is not None
+    def _reanchor(self, plan: Plan, now: float, why: str) -> None:
+        """A plan that cannot be switched to as it is becomes the warm start of an immediate request."""
+        self.sink("event", text=why, level="WARN")
+        self._pending_anchor = plan
+        self._submit(RequestKind.WARM, now, plan)
+
+    def _start_state(self, base: Plan, t0: float, now: float) -> tuple[KinematicState, bool]:
+        """The state at t0 of ``base`` (the plan the stream follows then), or the vehicle's measured state
+        carried to t0 when tracking is poor; and whether it is the measured one."""
         state = base.trajectory.sample(t0 - base.t0_s)
         tel = self.link.telemetry
         current = self._plan_at(now)
         if tel.position_m is None or tel.velocity_m_s is None or current is None or now < current.t0_s:
-            return state
+            return state, False
         here = current.trajectory.sample(now - current.t0_s)
         e_p = tel.position_m - here.position_m
         e_v = tel.velocity_m_s - here.velocity_m_s
         if np.linalg.norm(e_p) <= self.cfg.tracking_error_m and np.linalg.norm(e_v) <= self.cfg.tracking_error_m_s:
-            return state
+            return state, False
         self.stats.replans_from_measured += 1
         self.sink(
             "event",
@@ -400,30 +404,22 @@ class FlightLoop:
         u = self.mission.uav
         p = state.position_m + e_p
         p[2] = min(max(p[2], u.min_alt_m + 0.5), u.max_alt_m - 0.5)
-        v = state.velocity_m_s + e_v
-        speed = float(np.linalg.norm(v))
-        if speed > 0.97 * u.max_speed_m_s:
-            v = v * (0.97 * u.max_speed_m_s / speed)
-        a = state.acceleration_m_s2
-        accel = float(np.linalg.norm(a))
-        if accel > 0.97 * u.max_accel_m_s2:
-            a = a * (0.97 * u.max_accel_m_s2 / accel)
-        return KinematicState(p, v, a)
+        v = _within(state.velocity_m_s + e_v, 0.97 * u.max_speed_m_s)
+        a = _within(state.acceleration_m_s2, 0.97 * u.max_accel_m_s2)
+        return KinematicState(p, v, a), True
 
     def _submit(self, kind: RequestKind, now: float, previous: Plan | None) -> None:
         t0 = now + self.lead_s(kind)
         base = self._plan_at(t0)
         if base is None:
             return
-        measured_before = self.stats.replans_from_measured
-        start = self._start_state(t0, now)
+        start, measured = self._start_state(base, t0, now)
         self.stats.replans += 1
         self.stats.cold_replans += kind is RequestKind.COLD
         self._request_report_s = self._last_report_s
         self._next_replan = now + self.mission.planner.replan_period_s
         req = self._request(start, t0)
-        if self.stats.replans_from_measured > measured_before:
-            self._from_measured.add(id(req))
+        self._measured_request = req if measured else None  # one request is in flight at a time
         self.executor.submit(kind, req, previous, now)
 
     def _maybe_replan(self, now: float) -> None:

@@ -316,7 +316,7 @@ class CfcScaPlanner:
         node's data collected on the way), else None. A start that is moving, or a
         fastest path no shorter than the initial path, is not probed.
         """
-        if np.linalg.norm(req.start.velocity_m_s) > 1e-6 or np.linalg.norm(req.start.acceleration_m_s2) > 1e-6:
+        if not _at_rest(req):
             return None
         limit = kinematic_limit(self.mission, req.start.position_m)
         stats["kinematic_limit_s"] = limit.time_s
@@ -436,7 +436,7 @@ class CfcScaPlanner:
             return coarse
         # the coarse grid's margins make it conservative: search two coarse intervals down (not below the limit)
         floor_s = remaining_lower_bound_s(req)
-        if np.linalg.norm(req.start.velocity_m_s) < 1e-6:
+        if _at_rest(req):
             floor_s = kinematic_limit(self.mission, req.start.position_m).time_s
         lo = max(0, n_hi - 2 * step // m - 1, math.floor(floor_s / (m * self.mission.planner.slot_s)) - 1)
         best, hi = att, n_hi
@@ -511,6 +511,11 @@ class CfcScaPlanner:
             states[k] = np.concatenate([st.position_m, st.velocity_m_s * factor, st.acceleration_m_s2 * factor**2])
         guess = prob.guess(states, np.zeros((prob.n, 3)))
         return self._sca(req, prob, active, ref, guess, iterations, True, robust)
+
+
+def _at_rest(req: PlanRequest) -> bool:
+    """The request starts at rest, where the kinematic limit (a rest-to-rest flight) applies."""
+    return bool(np.linalg.norm(req.start.velocity_m_s) <= 1e-6 and np.linalg.norm(req.start.acceleration_m_s2) <= 1e-6)
 
 
 def cfc_initial_path(req: PlanRequest) -> InitialPath:
