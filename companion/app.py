@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from companion.flight import limits
+from companion.flight.autopilots import AutopilotKind
 from companion.flight.ingest import Inbox, Ingest
 from companion.flight.link import VehicleLink
 from companion.flight.loop import ExitReason, FlightLoop, LoopConfig
@@ -38,7 +40,7 @@ class Sink:
         self._last_vel: tuple[float, np.ndarray] | None = None
         self._speed = 0.0
         self._altitude = math.nan
-        self._mode: tuple[int, int] | None = None
+        self._mode: tuple[int, bool] | None = None
         self._rejected_logged = 0
         self._statustexts_seen = 0
 
@@ -92,12 +94,9 @@ class Sink:
             self.rec.event(f"rejected {rejected - self._rejected_logged} reports (so far: {kinds})", "WARN")
             self._rejected_logged = rejected
         t = loop.link.telemetry
-        mode = (t.px4_main, t.px4_sub)
+        mode = (t.custom_mode, t.armed)
         if mode != self._mode and t.heartbeat_s > 0:
-            self.rec.event(
-                f"autopilot mode {mode[0]}.{mode[1]}{' (offboard)' if t.in_offboard else ''}, "
-                f"{'armed' if t.armed else 'disarmed'}"
-            )
+            self.rec.event(f"autopilot mode {t.mode_name}, {'armed' if t.armed else 'disarmed'}")
             self._mode = mode
         for text in t.statustexts[self._statustexts_seen :]:
             self.rec.event(f"autopilot: {text}", "WARN" if "ailsafe" in text else "INFO")
@@ -124,7 +123,7 @@ class Sink:
         status = {
             "stamp_s": now,
             "phase": loop.phase.value,
-            "mode": f"{t.px4_main}.{t.px4_sub}",
+            "mode": t.mode_name,
             "armed": t.armed,
             "mission_time_s": loop.mission_time(now),
             "remaining_bits": {
@@ -148,14 +147,21 @@ def run(
     epoch_s: float | None = None,
     time_limit_s: float = 600.0,
     link_wait_s: float = 30.0,
+    autopilot: AutopilotKind | None = None,
 ) -> tuple[ExitReason, dict]:
-    """Fly the mission; returns the exit reason and the loop's summary (also written to out_dir)."""
+    """Fly the mission; returns the exit reason and the loop's summary (also written to out_dir).
+
+    Before flying, waits up to ``link_wait_s`` for the autopilot (recognised from
+    its HEARTBEAT unless ``autopilot`` says) and applies the mission's limit policy
+    (:mod:`companion.flight.limits`; raises :class:`LimitsRefused`); after the
+    loop, restores any parameter it changed.
+    """
     import zenoh
 
     out_dir.mkdir(parents=True, exist_ok=True)
     epoch = epoch_s if epoch_s is not None else time.time()
     recorder = Recorder(out_dir / "companion.rrd", recording_id or str(uuid.uuid4()))
-    link = VehicleLink(mavlink_url, mission)
+    link = VehicleLink(mavlink_url, mission, autopilot=autopilot)
     session = None
     inbox = Inbox(mission.name)
     recorder.open()
@@ -174,6 +180,10 @@ def run(
             except ValueError:  # NaN in a payload: not sent
                 log.debug("payload for %s not encodable", key)
 
+        prepared = limits.prepare(link, mission, time.time, time.sleep, timeout_s=link_wait_s)
+        for note in prepared.notes:
+            recorder.event(note)
+        mission = prepared.mission
         ingest = Ingest(mission)
         sink = Sink(mission, recorder, ingest, publish, epoch)
         link.on_position = sink.on_position
@@ -188,7 +198,22 @@ def run(
             truth_epoch_s=epoch,
         )
         reason = loop.run(stop)
-        summary = {"mission": mission.name, "planner": planner_name, **loop.summary()}
+        unrestored = limits.restore(link, prepared, time.time, time.sleep) if link.connected(time.time()) else []
+        assert link.profile is not None
+        summary = {
+            "mission": mission.name,
+            "planner": planner_name,
+            "autopilot": link.profile.kind.value,
+            "autopilot_limits": {
+                "policy": mission.autopilot.limits.value,
+                "notes": prepared.notes,
+                "planned_max_speed_m_s": mission.uav.max_speed_m_s,
+                "planned_max_accel_m_s2": mission.uav.max_accel_m_s2,
+                "restored": sorted(set(prepared.restore) - set(unrestored)),
+                "not_restored": unrestored,
+            },
+            **loop.summary(),
+        }
         (out_dir / "companion.json").write_text(json.dumps(summary, indent=1) + "\n")
         return reason, summary
     finally:

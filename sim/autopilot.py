@@ -90,6 +90,10 @@ DEFAULT_PARAMS = {
     "MPC_Z_V_AUTO_DN": 3.0,
     "MPC_XY_VEL_MAX": 27.5,
     "MPC_ACC_HOR_MAX": 7.0,
+    "MPC_Z_VEL_MAX_UP": 27.5,
+    "MPC_Z_VEL_MAX_DN": 27.5,
+    "MPC_TILTMAX_AIR": 60.0,
+    "COM_OBL_RC_ACT": 5.0,  # Hold on a lost offboard stream (the simulator always holds)
     "BAT_CRIT_THR": 0.07,
 }
 
@@ -106,6 +110,7 @@ class Autopilot:
         u = self.mission.uav
         self.params["MPC_XY_VEL_MAX"] = u.max_speed_m_s * 1.1
         self.params["MPC_ACC_HOR_MAX"] = u.max_accel_m_s2 * 1.4
+        self.params["MPC_Z_VEL_MAX_UP"] = self.params["MPC_Z_VEL_MAX_DN"] = u.max_speed_m_s * 1.1
         self.state = VehicleState.landed(u.start_m, 0.0)
         self.home_m = self.state.position_m.copy()
         self.ctrl = ControllerState()

@@ -25,25 +25,26 @@ from typing import Any
 
 import numpy as np
 
+from companion.flight.autopilots import PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_LOITER, Px4Profile
 from companion.flight.executor import DeterministicLatency, Latency, VirtualExecutor
 from companion.flight.ingest import Inbox, Ingest
-from companion.flight.link import PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_LOITER, Telemetry
+from companion.flight.link import Telemetry
 from companion.flight.loop import FlightLoop, LoopConfig
 from companion.flight.metrics import summarize
 from companion.model import bus
 from companion.model.mission import Mission
 from companion.planning.planners import Planner, make_planner
 from sim.autopilot import Autopilot
+from sim.feed import VehicleSample, WorldFeed
 from sim.vehicle import Setpoint, VehicleParams
-from sim.world import build
 
 PHYSICS_HZ = 250.0
 LOOP_EVERY = 2  # physics steps per loop tick (the companion's loop ticks every few ms)
 TELEMETRY_HZ = 30.0  # LOCAL_POSITION_NED, as the simulator streams it
-TRUTH_HZ = 50.0  # ground-truth rows, as the simulator's truth.jsonl
 SERIES_HZ = 10.0  # rows for the figures
 
 ARM, TAKEOFF, LAND = 400, 22, 21  # MAV_CMD ids the loop reads acks of
+PX4 = Px4Profile()  # the simulator's autopilot is a PX4
 
 
 class InProcessVehicle:
@@ -68,7 +69,9 @@ class InProcessVehicle:
         t, ap = self.telemetry, self.ap
         t.heartbeat_s = now_s
         t.armed = ap.armed
-        t.px4_main, t.px4_sub = ap.mode.value
+        t.custom_mode = ap.mode.custom_mode
+        t.mode = PX4.mode(t.custom_mode)
+        t.mode_name = PX4.mode_name(t.custom_mode)
         t.landed = int(ap.landed_state)
         if now_s >= self._next_position:
             self._next_position = now_s + 1.0 / TELEMETRY_HZ
@@ -138,7 +141,6 @@ def fly(
     """
     wall0 = time.perf_counter()
     mission = replace(mission, seed=int(seed))
-    _world, sensing, radio = build(mission)
     ap = Autopilot(mission, vehicle or VehicleParams())
     link = InProcessVehicle(ap)
     planner = make_planner(planner_name, mission)
@@ -156,13 +158,20 @@ def fly(
         truth_epoch_s=0.0,
         executor=VirtualExecutor(planner, latency, rule or DeterministicLatency()),
     )
-    fleet, dt = mission.name, 1.0 / PHYSICS_HZ
-    slot_s, report_s = mission.planner.slot_s, 1.0 / mission.sensing.report_rate_hz
+    dt = 1.0 / PHYSICS_HZ
     t, step = 0.0, 0
-    next_slot, next_report, next_truth, next_series = slot_s, 0.0, 0.0, 0.0
-    truth: list[dict[str, Any]] = []
-    rows: dict[str, list] = {k: [] for k in ("t", "p", "v", "bits", "rate")}
+    next_series = 0.0
+    node_index = {n.id: i for i, n in enumerate(mission.nodes)}
     last_rates = np.zeros(len(mission.nodes))
+
+    def publish(key: str, payload: dict) -> None:
+        if "node_id" in payload:
+            last_rates[node_index[payload["node_id"]]] = payload["rate_bps"]
+        inbox.put(key, bus.encode(payload))
+
+    feed = WorldFeed(mission, publish, wall=lambda: t)
+    radio = feed.radio
+    rows: dict[str, list] = {k: [] for k in ("t", "p", "v", "bits", "rate")}
     deadline = time_limit_s + 120.0  # take-off and landing on top of the loop's own limit
     while loop.exit is None and not loop.mission_over and t < deadline:
         if step % LOOP_EVERY == 0:
@@ -170,19 +179,8 @@ def fly(
         step += 1
         t = step * dt
         ap.tick(t, dt)
-        if t + 1e-9 >= next_slot:
-            next_slot += slot_s
-            for i, sample in enumerate(radio.slot(t, ap.state.position_m, t)):
-                last_rates[i] = sample.rate_bps
-                inbox.put(bus.radio_key(fleet, sample.node_id), bus.encode(sample.to_json()))
-        if t + 1e-9 >= next_report:
-            next_report += report_s
-            for rep in sensing.reports(t, t):
-                key = bus.node_report_key if rep.kind == "node" else bus.jammer_report_key
-                inbox.put(key(fleet, rep.id), bus.encode(rep.to_json()))
-        if t + 1e-9 >= next_truth:
-            next_truth += 1.0 / TRUTH_HZ
-            truth.append(_truth_row(t, ap, radio.received_bits))
+        st = ap.state
+        feed.advance(t, VehicleSample(st.position_m, st.velocity_m_s, ap.armed, ap.mode.name, st.energy_used_j))
         start = loop.stats.mission_start_s
         if start is not None and t >= start and t + 1e-9 >= next_series:
             next_series = t + 1.0 / SERIES_HZ
@@ -195,23 +193,12 @@ def fly(
     record = {"planner": planner_name, **loop.summary()}
     if record["exit"] is None:
         record["exit"] = "no first plan" if loop.stats.mission_start_s is None else "timeout"
-    summary = summarize(mission, truth, record)
+    summary = summarize(mission, feed.truth, record)
     summary["latency"] = latency.value
     summary["virtual_time_s"] = t
     series = {k: np.array(v) for k, v in rows.items()}
     node_power = mission.nodes[0].power_mw if mission.nodes else math.nan
     return Run(planner_name, node_power, int(seed), summary, series, time.perf_counter() - wall0)
-
-
-def _truth_row(t: float, ap: Autopilot, bits: np.ndarray) -> dict[str, Any]:
-    st = ap.state
-    return {
-        "t_s": t,
-        "wall_s": t,
-        "position_m": st.position_m.tolist(),
-        "velocity_m_s": st.velocity_m_s.tolist(),
-        "bits": bits.tolist(),
-    }
 
 
 #: Fields that are wall-clock measurements, not part of the flight (excluded from determinism).

@@ -35,6 +35,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from companion.flight.autopilots import FlightMode
 from companion.flight.executor import PlanExecutor, PlanResult, RequestKind, ThreadedExecutor
 from companion.flight.ingest import Ingest
 from companion.flight.link import Telemetry
@@ -48,7 +49,7 @@ from companion.planning.scene import PlanRequest
 
 log = logging.getLogger(__name__)
 
-TAKEOFF_CMD, LAND_CMD, ACCEPTED = 22, 21, 0  # MAV_CMD_NAV_TAKEOFF, MAV_CMD_NAV_LAND, MAV_RESULT_ACCEPTED
+TAKEOFF_CMD, ACCEPTED = 22, 0  # MAV_CMD_NAV_TAKEOFF, MAV_RESULT_ACCEPTED
 
 
 class ExitReason(enum.Enum):
@@ -508,9 +509,9 @@ class FlightLoop:
             elif self._retry(now):
                 self.link.hold()
         elif self.phase is Phase.LAND:
-            if not t.armed and t.on_ground:
+            if not t.armed and (t.on_ground or t.landed == 0):  # landed and disarmed itself
                 self._finish(self._end_reason or ExitReason.COMPLETED, now)
-            elif self.link.acks.get(LAND_CMD) != ACCEPTED and self._retry(now):
+            elif t.mode is not FlightMode.LAND and self._retry(now):
                 self.link.land()
 
     def _finish(self, reason: ExitReason, now: float) -> None:

@@ -47,6 +47,21 @@ class Motion:
     turn_sigma_rad_s: float = 0.0
 
 
+class LimitPolicy(enum.Enum):
+    """What the companion does when the autopilot's speed/acceleration/tilt parameters cannot fly the plan."""
+
+    SET = "set"  # set them for the mission, restore them after landing
+    CLAMP = "clamp"  # plan within the stricter of the mission's and the autopilot's limits
+    REFUSE = "refuse"  # refuse to start, naming the parameter
+
+
+@dataclass(frozen=True)
+class AutopilotConfig:
+    """``[autopilot]``: how the companion treats the autopilot's own limits."""
+
+    limits: LimitPolicy = LimitPolicy.SET
+
+
 @dataclass(frozen=True)
 class Origin:
     lat_deg: float = 0.0
@@ -140,6 +155,7 @@ class Mission:
     obstacles: tuple[Obstacle, ...] = ()
     origin: Origin = field(default_factory=Origin)
     sensing: Sensing = field(default_factory=Sensing)
+    autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
     source: str = "<mission>"
 
     def __post_init__(self) -> None:
@@ -305,7 +321,18 @@ def _parse_motion(r: _Reader | None) -> Motion:
 
 
 def _parse_mission(r: _Reader) -> Mission:
-    r.reject_unknown({"name", "seed", "origin", "uav", "radio", "planner", "sensing", "nodes", "jammers", "obstacles"})
+    r.reject_unknown(
+        {"name", "seed", "origin", "uav", "radio", "planner", "sensing", "autopilot", "nodes", "jammers", "obstacles"}
+    )
+    ap = r.table("autopilot", optional=True)
+    autopilot = AutopilotConfig()
+    if ap is not None:
+        ap.reject_unknown({"limits"})
+        name = ap.string("limits", LimitPolicy.SET.value)
+        try:
+            autopilot = AutopilotConfig(LimitPolicy(name))
+        except ValueError:
+            ap.fail(f"expected one of {', '.join(p.value for p in LimitPolicy)}, not {name!r}", "limits")
     o = r.table("origin", optional=True)
     origin = Origin()
     if o is not None:
@@ -419,6 +446,7 @@ def _parse_mission(r: _Reader) -> Mission:
         obstacles=tuple(obstacles),
         origin=origin,
         sensing=sensing,
+        autopilot=autopilot,
         source=r.source,
     )
 

@@ -1,0 +1,255 @@
+"""What differs between autopilots, one profile per autopilot (PX4, ArduPilot Copter).
+
+The flight loop speaks in :class:`FlightMode` and asks the link to arm, take
+off, hold, land and stream setpoints; the link asks the vehicle's profile how
+each is done on that autopilot: mode numbers and how to enter them, whether a
+mode must be set before arming, the take-off altitude reference, which
+telemetry streams to request, the setpoint type mask, how landing is commanded,
+which parameters bound speed, acceleration and tilt (and their units), what the
+autopilot does when setpoints stop, and how its parameter values are encoded.
+
+Sources: PX4 ``px4_custom_mode.h``, ``commander`` and ``mc_pos_control`` parameters
+(v1.16); ArduCopter ``mode.h``, ``mode_guided.cpp``, ``AC_WPNav`` and
+``AC_PosControl`` parameters (4.5). Both verified against the SITL binaries in
+``../shared/autopilots``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import Enum
+from typing import Protocol
+
+from pymavlink.dialects.v20 import common as mavlink
+
+G_M_S2 = 9.80665
+
+
+class AutopilotKind(Enum):
+    PX4 = "px4"
+    ARDUPILOT = "ardupilot"
+
+
+class FlightMode(Enum):
+    """The modes the loop distinguishes; every other autopilot mode is OTHER."""
+
+    EXTERNAL = "external"  # PX4 Offboard, ArduPilot Guided: the companion's setpoints fly the vehicle
+    HOLD = "hold"  # PX4 Hold (Auto.Loiter), ArduPilot Brake
+    TAKEOFF = "takeoff"
+    LAND = "land"
+    RETURN = "return"
+    OTHER = "other"
+
+
+class Limit(Enum):
+    """Which of the mission's limits an autopilot parameter bounds."""
+
+    HORIZONTAL_SPEED = "horizontal speed"
+    CLIMB_SPEED = "climb speed"
+    DESCENT_SPEED = "descent speed"
+    HORIZONTAL_ACCEL = "horizontal acceleration"
+    TILT = "tilt"
+
+
+@dataclass(frozen=True)
+class LimitParam:
+    """An autopilot parameter that bounds a limit; SI value = raw value × ``scale``."""
+
+    name: str
+    limit: Limit
+    scale: float = 1.0
+
+    def si(self, raw: float) -> float:
+        return raw * self.scale
+
+    def raw(self, si: float) -> float:
+        return si / self.scale
+
+
+@dataclass(frozen=True)
+class RequiredParam:
+    """A parameter the companion's own loss behaviour depends on (checked or set before flight)."""
+
+    name: str
+    value: float
+    why: str
+
+
+def required_si(limit: Limit, max_speed_m_s: float, max_accel_m_s2: float) -> float:
+    """The SI value a limit parameter needs for a plan at the mission's limits (tilt in degrees)."""
+    if limit is Limit.TILT:
+        # Hover thrust plus the plan's horizontal acceleration, with 25 % for drag and feedback.
+        return math.degrees(math.atan(1.25 * max_accel_m_s2 / G_M_S2))
+    if limit is Limit.HORIZONTAL_ACCEL:
+        return max_accel_m_s2
+    return max_speed_m_s
+
+
+class AutopilotProfile(Protocol):
+    """The plug-in boundary between the loop and an autopilot."""
+
+    kind: AutopilotKind
+    #: MAV_AUTOPILOT value in its HEARTBEAT.
+    heartbeat_autopilot: int
+    #: MAV_CMD_NAV_TAKEOFF param7 is AMSL (PX4) or relative to home (ArduPilot).
+    takeoff_amsl: bool
+    #: Setpoints must stream this long before the external mode is accepted.
+    prestream_s: float
+    #: PARAM_VALUE carries integers bytewise (PX4) or C-cast to float (ArduPilot).
+    param_bytewise: bool
+    #: MAVLink message ids and rates (Hz) the companion requests with SET_MESSAGE_INTERVAL.
+    streams: tuple[tuple[int, float], ...]
+    limit_params: tuple[LimitParam, ...]
+    required_params: tuple[RequiredParam, ...]
+    #: What the autopilot does when the setpoint stream stops (for logs and docs).
+    on_setpoint_loss: str
+
+    def mode(self, custom_mode: int) -> FlightMode: ...
+
+    def set_mode_params(self, mode: FlightMode) -> tuple[float, float, float]:
+        """MAV_CMD_DO_SET_MODE params 1–3 that enter ``mode``."""
+        ...
+
+    def mode_name(self, custom_mode: int) -> str: ...
+
+    #: Mode to enter before arming (ArduPilot takes off only from Guided), or None.
+    arm_in: FlightMode | None
+    #: Land by entering the LAND mode (ArduPilot) rather than MAV_CMD_NAV_LAND (PX4).
+    land_by_mode: bool
+
+
+_STREAMS = (
+    (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 50.0),
+    (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 10.0),
+    (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0),
+    (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 1.0),
+)
+
+# PX4 custom_mode: main mode in bits 16–23, sub mode in bits 24–31.
+PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_MAIN_POSCTL = 4, 6, 3
+PX4_SUB_TAKEOFF, PX4_SUB_LOITER, PX4_SUB_MISSION, PX4_SUB_RTL, PX4_SUB_LAND = 2, 3, 4, 5, 6
+_PX4_MODES = {
+    (PX4_MAIN_OFFBOARD, 0): FlightMode.EXTERNAL,
+    (PX4_MAIN_AUTO, PX4_SUB_LOITER): FlightMode.HOLD,
+    (PX4_MAIN_AUTO, PX4_SUB_TAKEOFF): FlightMode.TAKEOFF,
+    (PX4_MAIN_AUTO, PX4_SUB_LAND): FlightMode.LAND,
+    (PX4_MAIN_AUTO, PX4_SUB_RTL): FlightMode.RETURN,
+}
+_PX4_NAMES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED"}
+_PX4_SUB_NAMES = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND", 8: "FOLLOW"}
+
+
+def px4_custom_mode(main: int, sub: int = 0) -> int:
+    return (main << 16) | (sub << 24)
+
+
+@dataclass(frozen=True)
+class Px4Profile:
+    kind: AutopilotKind = AutopilotKind.PX4
+    heartbeat_autopilot: int = mavlink.MAV_AUTOPILOT_PX4
+    takeoff_amsl: bool = True
+    prestream_s: float = 1.0
+    param_bytewise: bool = True
+    streams: tuple[tuple[int, float], ...] = _STREAMS
+    limit_params: tuple[LimitParam, ...] = (
+        LimitParam("MPC_XY_VEL_MAX", Limit.HORIZONTAL_SPEED),
+        LimitParam("MPC_Z_VEL_MAX_UP", Limit.CLIMB_SPEED),
+        LimitParam("MPC_Z_VEL_MAX_DN", Limit.DESCENT_SPEED),
+        LimitParam("MPC_ACC_HOR_MAX", Limit.HORIZONTAL_ACCEL),
+        LimitParam("MPC_TILTMAX_AIR", Limit.TILT),
+    )
+    required_params: tuple[RequiredParam, ...] = (
+        RequiredParam(
+            "COM_OBL_RC_ACT",
+            5.0,
+            "on a lost setpoint stream PX4 falls back to Position mode, which without RC it cannot hold; 5 = Hold",
+        ),
+    )
+    on_setpoint_loss: str = "leaves Offboard after COM_OF_LOSS_T (1 s) for COM_OBL_RC_ACT (Hold when set to 5)"
+    arm_in: FlightMode | None = None
+    land_by_mode: bool = False
+
+    def mode(self, custom_mode: int) -> FlightMode:
+        main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+        return _PX4_MODES.get((main, sub if main == PX4_MAIN_AUTO else 0), FlightMode.OTHER)
+
+    def set_mode_params(self, mode: FlightMode) -> tuple[float, float, float]:
+        main, sub = {
+            FlightMode.EXTERNAL: (PX4_MAIN_OFFBOARD, 0),
+            FlightMode.HOLD: (PX4_MAIN_AUTO, PX4_SUB_LOITER),
+            FlightMode.LAND: (PX4_MAIN_AUTO, PX4_SUB_LAND),
+            FlightMode.RETURN: (PX4_MAIN_AUTO, PX4_SUB_RTL),
+            FlightMode.TAKEOFF: (PX4_MAIN_AUTO, PX4_SUB_TAKEOFF),
+        }[mode]
+        return float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub)
+
+    def mode_name(self, custom_mode: int) -> str:
+        main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+        name = _PX4_NAMES.get(main, str(main))
+        return f"{name}.{_PX4_SUB_NAMES.get(sub, str(sub))}" if main == PX4_MAIN_AUTO else name
+
+
+# ArduCopter mode numbers (mode.h).
+AP_STABILIZE, AP_AUTO, AP_GUIDED, AP_LOITER, AP_RTL, AP_LAND, AP_BRAKE = 0, 3, 4, 5, 6, 9, 17
+_AP_MODES = {
+    AP_GUIDED: FlightMode.EXTERNAL,
+    AP_BRAKE: FlightMode.HOLD,
+    AP_LAND: FlightMode.LAND,
+    AP_RTL: FlightMode.RETURN,
+}
+_AP_NAMES = {0: "STABILIZE", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL", 9: "LAND", 17: "BRAKE"}
+
+
+@dataclass(frozen=True)
+class ArduPilotProfile:
+    kind: AutopilotKind = AutopilotKind.ARDUPILOT
+    heartbeat_autopilot: int = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+    takeoff_amsl: bool = False
+    prestream_s: float = 0.0
+    param_bytewise: bool = False
+    streams: tuple[tuple[int, float], ...] = _STREAMS
+    limit_params: tuple[LimitParam, ...] = (
+        LimitParam("WPNAV_SPEED", Limit.HORIZONTAL_SPEED, 0.01),
+        LimitParam("WPNAV_SPEED_UP", Limit.CLIMB_SPEED, 0.01),
+        LimitParam("WPNAV_SPEED_DN", Limit.DESCENT_SPEED, 0.01),
+        LimitParam("WPNAV_ACCEL", Limit.HORIZONTAL_ACCEL, 0.01),
+        LimitParam("ANGLE_MAX", Limit.TILT, 0.01),
+    )
+    required_params: tuple[RequiredParam, ...] = ()
+    on_setpoint_loss: str = (
+        "stays in Guided; after GUID_TIMEOUT (3 s) it zeroes the velocity and acceleration targets and holds "
+        "the last position target"
+    )
+    arm_in: FlightMode | None = FlightMode.EXTERNAL
+    land_by_mode: bool = True
+
+    def mode(self, custom_mode: int) -> FlightMode:
+        return _AP_MODES.get(custom_mode, FlightMode.OTHER)
+
+    def set_mode_params(self, mode: FlightMode) -> tuple[float, float, float]:
+        number = {
+            FlightMode.EXTERNAL: AP_GUIDED,
+            FlightMode.HOLD: AP_BRAKE,
+            FlightMode.LAND: AP_LAND,
+            FlightMode.RETURN: AP_RTL,
+            FlightMode.TAKEOFF: AP_GUIDED,
+        }[mode]
+        return float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(number), 0.0
+
+    def mode_name(self, custom_mode: int) -> str:
+        return _AP_NAMES.get(custom_mode, str(custom_mode))
+
+
+PROFILES: dict[AutopilotKind, AutopilotProfile] = {
+    AutopilotKind.PX4: Px4Profile(),
+    AutopilotKind.ARDUPILOT: ArduPilotProfile(),
+}
+
+
+def profile_for_heartbeat(autopilot: int) -> AutopilotProfile | None:
+    """The profile for a HEARTBEAT's ``autopilot`` field, or None for one the companion does not fly."""
+    for profile in PROFILES.values():
+        if profile.heartbeat_autopilot == autopilot:
+            return profile
+    return None

@@ -1,0 +1,116 @@
+"""The world's outputs on a clock: radio slots, position reports, ground truth and its recording.
+
+One copy of the world's cadence, shared by the built-in simulator (vehicle
+state from its own physics) and ``corridor world`` (vehicle state from an
+external autopilot's telemetry): :meth:`WorldFeed.advance` runs every radio slot,
+report and truth row that falls due up to a world time, given where the vehicle
+is. Transport is the ``publish`` callable passed in; no I/O of its own except
+the optional recorder and :meth:`write_truth`.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.model import bus
+from companion.model.mission import Mission
+from sim.world import build
+
+TRUTH_PERIOD_S = 0.02
+LOG_PERIOD_S = 0.1
+
+
+@dataclass
+class VehicleSample:
+    """Where the vehicle is at a world time (mission ENU)."""
+
+    position_m: np.ndarray
+    velocity_m_s: np.ndarray
+    armed: bool
+    mode: str
+    energy_j: float | None = None
+
+
+class WorldFeed:
+    """Nodes, jammers, reports and the radio for one mission, advanced on a world clock (s)."""
+
+    def __init__(
+        self,
+        mission: Mission,
+        publish: Callable[[str, dict], None],
+        recorder: Any = None,
+        epoch_s: float | None = None,
+        keep_truth: bool = True,
+        wall: Callable[[], float] = time.time,
+    ) -> None:
+        """``wall``: the clock that stamps reports, radio samples and truth rows (the evaluator's is virtual)."""
+        self.mission = mission
+        self.publish = publish
+        self.recorder = recorder
+        self.epoch_s = epoch_s if epoch_s is not None else wall()
+        self.keep_truth = keep_truth
+        self.wall = wall
+        self.world, self.sensing, self.radio = build(mission)
+        self.truth: list[dict[str, Any]] = []
+        self._slot_s = mission.planner.slot_s
+        self._report_s = 1.0 / mission.sensing.report_rate_hz
+        self._next_slot, self._next_report, self._next_truth, self._next_log = self._slot_s, 0.0, 0.0, 0.0
+
+    def advance(self, t_s: float, vehicle: VehicleSample) -> None:
+        """Run everything due at or before world time ``t_s`` with the vehicle at ``vehicle``."""
+        fleet = self.mission.name
+        if t_s + 1e-9 >= self._next_slot:
+            self._next_slot += self._slot_s
+            for sample in self.radio.slot(t_s, vehicle.position_m, self.wall()):
+                self.publish(bus.radio_key(fleet, sample.node_id), sample.to_json())
+        if t_s + 1e-9 >= self._next_report:
+            self._next_report += self._report_s
+            for rep in self.sensing.reports(t_s, self.wall()):
+                key = bus.node_report_key if rep.kind == "node" else bus.jammer_report_key
+                self.publish(key(fleet, rep.id), rep.to_json())
+        if self.keep_truth and t_s + 1e-9 >= self._next_truth:
+            self._next_truth += TRUTH_PERIOD_S
+            self._record_truth(t_s, vehicle)
+        if self.recorder is not None and t_s + 1e-9 >= self._next_log:
+            self._next_log += LOG_PERIOD_S
+            self._log_truth(t_s, vehicle)
+
+    def _record_truth(self, t_s: float, v: VehicleSample) -> None:
+        self.truth.append(
+            {
+                "t_s": t_s,
+                "wall_s": self.wall(),
+                "position_m": [float(x) for x in v.position_m],
+                "velocity_m_s": [float(x) for x in v.velocity_m_s],
+                "armed": v.armed,
+                "mode": v.mode,
+                "bits": self.radio.received_bits.tolist(),
+                "nodes_m": self.world.node_positions_m(t_s).tolist(),
+                "jammers_m": self.world.jammer_positions_m(t_s).tolist(),
+                "energy_j": v.energy_j,
+            }
+        )
+
+    def _log_truth(self, t_s: float, v: VehicleSample) -> None:
+        rec, wall = self.recorder, self.wall()
+        rec.time(wall - self.epoch_s, wall)
+        rec.points("world/truth/uav", v.position_m, (0, 90, 200), radius=1.5)
+        for node, p in zip(self.mission.nodes, self.world.node_positions_m(t_s), strict=True):
+            rec.points(f"world/truth/node/{node.id}", p, (148, 0, 211), radius=5.0, labels=[node.id])
+        for jam, p in zip(self.mission.jammers, self.world.jammer_positions_m(t_s), strict=True):
+            rec.points(f"world/truth/jammer/{jam.id}", p, (178, 34, 34), radius=5.0, labels=[jam.id])
+        for node, bits in zip(self.mission.nodes, self.radio.received_bits, strict=True):
+            rec.scalar(f"truth_bits_received/{node.id}", float(bits))
+
+    def write_truth(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with path.open("w", encoding="utf-8") as fh:
+            for row in self.truth:
+                fh.write(json.dumps(row) + "\n")
