@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_REFUSED = 0, 1, 2, 3
 
 
 def _mission(path: str, power_mw: float | None = None):
@@ -117,8 +117,26 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_world(args: argparse.Namespace) -> int:
+    from sim.external import ExternalWorld  # the world is imported only by this subcommand
+
+    mission = _mission(args.mission, args.node_power_mw)
+    world = ExternalWorld(
+        mission,
+        args.vehicle,
+        args.zenoh,
+        truth_out=args.truth_out,
+        rerun_out=args.rerun_out,
+        recording_id=args.recording_id,
+        epoch_s=args.epoch_s,
+    )
+    world.run(_stop_on_signals())
+    return EXIT_OK
+
+
 def cmd_companion(args: argparse.Namespace) -> int:
     from companion import app
+    from companion.flight.autopilots import AutopilotKind
     from companion.flight.loop import ExitReason
 
     mission = _mission(args.mission, args.node_power_mw)
@@ -134,6 +152,7 @@ def cmd_companion(args: argparse.Namespace) -> int:
         args.epoch_s,
         args.time_limit_s,
         args.link_wait_s,
+        None if args.autopilot == "auto" else AutopilotKind(args.autopilot),
     )
     print(
         f"corridor companion: exit: {reason.value}"
@@ -147,7 +166,15 @@ def cmd_sitl(args: argparse.Namespace) -> int:
     from companion import sitl
 
     _mission(args.mission, args.node_power_mw)  # validate before starting anything
-    return sitl.run(args.mission, Path(args.out), args.planner, args.node_power_mw, args.time_limit_s)
+    return sitl.run(
+        args.mission,
+        Path(args.out),
+        args.planner,
+        args.node_power_mw,
+        args.time_limit_s,
+        autopilot=args.autopilot,
+        instance=args.instance,
+    )
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -219,7 +246,30 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--epoch-s", type=float, default=None)
     c.add_argument("--time-limit-s", type=float, default=600.0, help="mission time limit once flying")
     c.add_argument("--link-wait-s", type=float, default=30.0, help="how long to wait for the autopilot")
+    c.add_argument(
+        "--autopilot",
+        default="auto",
+        choices=("auto", "px4", "ardupilot"),
+        help="the autopilot's profile (default: recognised from its HEARTBEAT)",
+    )
     c.set_defaults(func=cmd_companion)
+
+    w = sub.add_parser(
+        "world", help="the simulator's world (nodes, jammers, reports, radio) around an external autopilot"
+    )
+    w.add_argument("mission")
+    w.add_argument(
+        "--vehicle",
+        required=True,
+        help="pymavlink URL of the vehicle's telemetry (e.g. tcp:127.0.0.1:5762, udpout:127.0.0.1:18570)",
+    )
+    w.add_argument("--zenoh", default=None, help="Zenoh JSON5 config file (default: peer on loopback)")
+    w.add_argument("--node-power-mw", type=float, default=None)
+    w.add_argument("--truth-out", default=None, help="write the vehicle's telemetry and the world's truth here")
+    w.add_argument("--rerun-out", default=None, help="record the world to this .rrd")
+    w.add_argument("--recording-id", default=None)
+    w.add_argument("--epoch-s", type=float, default=None)
+    w.set_defaults(func=cmd_world)
 
     t = sub.add_parser("sitl", help="simulator + companion as separate processes over real Zenoh and MAVLink")
     t.add_argument("mission")
@@ -227,6 +277,13 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--planner", default="cfc-sca-fast", choices=PLANNERS)
     t.add_argument("--node-power-mw", type=float, default=None)
     t.add_argument("--time-limit-s", type=float, default=300.0)
+    t.add_argument(
+        "--autopilot",
+        default="builtin",
+        choices=("builtin", "px4", "ardupilot"),
+        help="the built-in simulator, or the real PX4 SIH / ArduCopter SITL from ../shared/autopilots",
+    )
+    t.add_argument("--instance", type=int, default=0, help="PX4/ArduPilot SITL instance (distinct ports)")
     t.set_defaults(func=cmd_sitl)
 
     e = sub.add_parser("eval", help="planners × node powers × seeds in-process on a virtual clock")
@@ -251,6 +308,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     level = [logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)]
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    from companion.autopilot_sitl import SitlUnavailable
+    from companion.flight.limits import LimitsRefused
     from companion.model.mission import MissionError
     from companion.planning.planners import PlannerError
 
@@ -259,6 +318,12 @@ def main(argv: list[str] | None = None) -> int:
     except (MissionError, PlannerError) as exc:
         print(f"corridor: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except LimitsRefused as exc:
+        print(f"corridor: refused: {exc}", file=sys.stderr)
+        return EXIT_REFUSED
+    except (SitlUnavailable, ConnectionError) as exc:
+        print(f"corridor: {exc}", file=sys.stderr)
+        return EXIT_FAILED
     except KeyboardInterrupt:
         print("corridor: interrupted", file=sys.stderr)
         return 130

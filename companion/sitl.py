@@ -21,6 +21,8 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+from companion import autopilot_sitl
+from companion.flight.autopilots import AutopilotKind
 from companion.flight.metrics import summarize
 from companion.model import bus
 from companion.model.mission import Mission
@@ -85,7 +87,23 @@ class _Progress:
             self._session.close()
 
 
-def run(mission_path: str, out: Path, planner: str, node_power_mw: float | None, time_limit_s: float) -> int:
+def run(
+    mission_path: str,
+    out: Path,
+    planner: str,
+    node_power_mw: float | None,
+    time_limit_s: float,
+    autopilot: str = "builtin",
+    instance: int = 0,
+    autopilot_params: dict | None = None,
+) -> int:
+    """Fly one mission through separate processes; ``autopilot`` is builtin, px4 or ardupilot.
+
+    builtin: ``corridor sim`` (vehicle, autopilot and world) and ``corridor companion``.
+    px4 / ardupilot: the real SITL autopilot (:mod:`companion.autopilot_sitl`, instance
+    ``instance``, ``autopilot_params`` set at its boot), ``corridor world`` on its
+    telemetry and ``corridor companion`` on its companion link.
+    """
     mission = Mission.from_file(mission_path)
     if node_power_mw is not None:
         mission = mission.with_node_power(node_power_mw)
@@ -97,12 +115,22 @@ def run(mission_path: str, out: Path, planner: str, node_power_mw: float | None,
     if node_power_mw is not None:
         common += ["--node-power-mw", repr(node_power_mw)]
     py = [sys.executable, "-m", "companion.cli"]
-    sim_cmd = [
-        *py,
-        "sim",
-        mission_path,
-        "--mavlink",
-        f"udpout:127.0.0.1:{mav_port}",
+    external = None
+    if autopilot == "builtin":
+        sim_cmd = [
+            *py,
+            "sim",
+            mission_path,
+            "--mavlink",
+            f"udpout:127.0.0.1:{mav_port}",
+        ]
+        comp_url, link_wait = f"udpin:127.0.0.1:{mav_port}", 30.0
+    else:
+        kind = AutopilotKind(autopilot)
+        external = autopilot_sitl.start(kind, mission, out / "autopilot", instance, autopilot_params)
+        sim_cmd = [*py, "world", mission_path, "--vehicle", external.world_url]
+        comp_url, link_wait = external.companion_url, 150.0  # ArduPilot's EKF takes ~40 s to use GPS
+    sim_cmd += [
         "--zenoh",
         str(peer_cfg),
         "--truth-out",
@@ -116,7 +144,7 @@ def run(mission_path: str, out: Path, planner: str, node_power_mw: float | None,
         "companion",
         mission_path,
         "--mavlink",
-        f"udpin:127.0.0.1:{mav_port}",
+        comp_url,
         "--zenoh",
         str(hub_cfg),
         "--out",
@@ -125,11 +153,16 @@ def run(mission_path: str, out: Path, planner: str, node_power_mw: float | None,
         planner,
         "--time-limit-s",
         repr(time_limit_s),
+        "--link-wait-s",
+        repr(link_wait),
         *common,
     ]
+    if external is not None:
+        comp_cmd += ["--autopilot", autopilot]
     sim_log, comp_log = (out / "sim.log").open("w"), (out / "companion.log").open("w")
     print(
-        f"corridor sitl: {mission.name}, planner {planner}, MAVLink udp {mav_port}, Zenoh tcp {zenoh_port}, "
+        f"corridor sitl: {mission.name}, planner {planner}, autopilot {autopilot}, MAVLink {comp_url}, "
+        f"Zenoh tcp {zenoh_port}, "
         f"output in {out}",
         flush=True,
     )
@@ -146,11 +179,11 @@ def run(mission_path: str, out: Path, planner: str, node_power_mw: float | None,
     old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         progress.start()
-        deadline = time.monotonic() + time_limit_s + 180.0
+        deadline = time.monotonic() + time_limit_s + 180.0 + (link_wait if external else 0.0)
         next_print = time.monotonic() + 2.0
         while comp.poll() is None and time.monotonic() < deadline:
             if sim.poll() is not None:
-                print("corridor sitl: the simulator exited early; see sim.log", flush=True)
+                print("corridor sitl: the simulator/world exited early; see sim.log", flush=True)
                 comp.send_signal(signal.SIGINT)
                 break
             if time.monotonic() >= next_print:
@@ -161,7 +194,12 @@ def run(mission_path: str, out: Path, planner: str, node_power_mw: float | None,
             time.sleep(0.1)
         if comp.poll() is None:
             comp.send_signal(signal.SIGINT)
-        comp.wait(30)
+        try:
+            comp.wait(30)
+        except subprocess.TimeoutExpired:
+            print("corridor sitl: the companion did not stop within 30 s; killed", flush=True)
+            comp.kill()
+            comp.wait(5)
     finally:
         progress.stop()
         if sim.poll() is None:
@@ -170,6 +208,8 @@ def run(mission_path: str, out: Path, planner: str, node_power_mw: float | None,
             sim.wait(30)
         except subprocess.TimeoutExpired:
             sim.kill()
+        if external is not None:
+            external.stop()
         for s, handler in old.items():
             signal.signal(s, handler)
         sim_log.close()
@@ -178,6 +218,8 @@ def run(mission_path: str, out: Path, planner: str, node_power_mw: float | None,
     truth = [json.loads(line) for line in truth_path.read_text().splitlines()] if truth_path.exists() else []
     companion = json.loads(comp_path.read_text()) if comp_path.exists() else {"exit": "crashed"}
     summary = summarize(mission, truth, companion)
+    summary["autopilot"] = companion.get("autopilot", autopilot)
+    summary["autopilot_limits"] = companion.get("autopilot_limits")
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     mt = summary.get("mission_time_s")
     print(

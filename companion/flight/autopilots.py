@@ -94,6 +94,8 @@ class AutopilotProfile(Protocol):
     heartbeat_autopilot: int
     #: MAV_CMD_NAV_TAKEOFF param7 is AMSL (PX4) or relative to home (ArduPilot).
     takeoff_amsl: bool
+    #: NAV_TAKEOFF params 1–6: NaN ("current", PX4) or 0 (ArduPilot SITL traps on NaN).
+    takeoff_unused: float
     #: Setpoints must stream this long before the external mode is accepted.
     prestream_s: float
     #: PARAM_VALUE carries integers bytewise (PX4) or C-cast to float (ArduPilot).
@@ -149,6 +151,7 @@ class Px4Profile:
     kind: AutopilotKind = AutopilotKind.PX4
     heartbeat_autopilot: int = mavlink.MAV_AUTOPILOT_PX4
     takeoff_amsl: bool = True
+    takeoff_unused: float = math.nan
     prestream_s: float = 1.0
     param_bytewise: bool = True
     streams: tuple[tuple[int, float], ...] = _STREAMS
@@ -206,6 +209,7 @@ class ArduPilotProfile:
     kind: AutopilotKind = AutopilotKind.ARDUPILOT
     heartbeat_autopilot: int = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
     takeoff_amsl: bool = False
+    takeoff_unused: float = 0.0
     prestream_s: float = 0.0
     param_bytewise: bool = False
     streams: tuple[tuple[int, float], ...] = _STREAMS

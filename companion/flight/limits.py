@@ -29,6 +29,8 @@ from companion.model.mission import LimitPolicy, Mission, Uav
 
 log = logging.getLogger(__name__)
 
+REAL32 = 9  # MAV_PARAM_TYPE_REAL32
+
 SPEED_HEADROOM = 1.1  # set speed limits this far above the plan's, as PX4's defaults sit above their cruise
 
 
@@ -140,7 +142,10 @@ class _Driver:
         return out
 
     def set(self, name: str, value: float, param_type: int, timeout_s: float = 6.0) -> float:
+        """Set and read back; an integer parameter gets the next integer up (limits are only raised)."""
         link = self.link
+        if param_type != REAL32:
+            value = float(math.ceil(value - 1e-6))
         for _ in range(3):
             link.send_param(name, value, param_type)  # type: ignore[attr-defined]
             if self.wait(lambda: name in link.params, timeout_s / 3):  # type: ignore[attr-defined]

@@ -14,6 +14,7 @@ import logging
 import math
 import os
 import struct
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -114,14 +115,23 @@ class VehicleLink:
         self._next_streams = -math.inf
         self.on_position: Any = None  # called with (position_m, velocity_m_s, now_s) on every sample
 
-    def open(self) -> None:
-        self.conn = mavutil.mavlink_connection(
-            self.url,
-            source_system=self.system_id,
-            source_component=self.component_id,
-            dialect="common",
-            autoreconnect=True,
-        )
+    def open(self, timeout_s: float = 30.0) -> None:
+        """Open the connection; a TCP server that is not listening yet is retried for ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                self.conn = mavutil.mavlink_connection(
+                    self.url,
+                    source_system=self.system_id,
+                    source_component=self.component_id,
+                    dialect="common",
+                    autoreconnect=True,
+                )
+                return
+            except OSError as exc:
+                if time.monotonic() >= deadline:
+                    raise ConnectionError(f"cannot open MAVLink {self.url}: {exc}") from None
+                time.sleep(0.5)
 
     def close(self) -> None:
         if self.conn is not None:
@@ -260,9 +270,9 @@ class VehicleLink:
         )
 
     def command(self, command: int, *params: float) -> None:
-        """Send COMMAND_LONG (unused params NaN); its ack lands in ``acks[command]``."""
+        """Send COMMAND_LONG (unused params 0); its ack lands in ``acks[command]``."""
         self.acks.pop(command, None)
-        p = [*params] + [math.nan] * (7 - len(params))
+        p = [*params] + [0.0] * (7 - len(params))  # ArduPilot SITL traps on NaN where PX4 would ignore it
         self.conn.mav.command_long_send(self.target_system, mavlink.MAV_COMP_ID_AUTOPILOT1, command, 0, *p)
 
     def _profile(self) -> AutopilotProfile:
@@ -285,7 +295,7 @@ class VehicleLink:
             param7 = self.mission.origin.alt_m + altitude_m
         else:
             param7 = altitude_m - (float(self.home_m[2]) if self.home_m is not None else 0.0)
-        self.command(mavlink.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 6), param7)
+        self.command(mavlink.MAV_CMD_NAV_TAKEOFF, *([p.takeoff_unused] * 6), param7)
 
     def set_mode(self, mode: FlightMode) -> None:
         self.command(mavlink.MAV_CMD_DO_SET_MODE, *self._profile().set_mode_params(mode))
