@@ -220,10 +220,17 @@ class ArduPilotProfile:
         LimitParam("WPNAV_ACCEL", Limit.HORIZONTAL_ACCEL, 0.01),
         LimitParam("ANGLE_MAX", Limit.TILT, 0.01),
     )
-    required_params: tuple[RequiredParam, ...] = ()
+    required_params: tuple[RequiredParam, ...] = (
+        RequiredParam(
+            "GUID_TIMEOUT",
+            1.0,
+            "on a lost setpoint stream Guided flies the last velocity and acceleration targets for GUID_TIMEOUT "
+            "(3 s by default, 75 m at 25 m/s) before holding; 1 s",
+        ),
+    )
     on_setpoint_loss: str = (
-        "stays in Guided; after GUID_TIMEOUT (3 s) it zeroes the velocity and acceleration targets and holds "
-        "the last position target"
+        "stays in Guided; after GUID_TIMEOUT (set to 1 s by the companion) it zeroes the velocity and "
+        "acceleration targets and holds the last position target"
     )
     arm_in: FlightMode | None = FlightMode.EXTERNAL
     land_by_mode: bool = True

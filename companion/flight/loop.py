@@ -83,6 +83,13 @@ class LoopConfig:
     ``tracking_error_m`` / ``tracking_error_m_s``: beyond these position /
     velocity errors between the vehicle and the plan, a replan starts from the
     vehicle's measured state instead of the plan's.
+    Recovery: when the loop itself stalled for ``stall_s`` (its process frozen,
+    its host overloaded), the vehicle is ``recover_error_m`` off the plan, or the
+    autopilot left the external mode after a gap in the stream or the link (its
+    failsafe), the plan is dropped; the vehicle is held where it would stop,
+    re-enters the external mode with a pre-stream if it left it, and once within
+    ``settle_m`` and ``settle_m_s`` of rest there, a new plan starts from it. A
+    mode change with the stream and link intact is the operator's: no recovery.
     """
 
     setpoint_hz: float = 30.0
@@ -101,6 +108,11 @@ class LoopConfig:
     tracking_error_m_s: float = 2.0
     late_tolerance_s: float = 0.05
     join_tolerance_m: float = 0.5
+    stall_s: float = 0.5
+    recover_error_m: float = 25.0
+    settle_m: float = 3.0
+    settle_m_s: float = 1.0
+    max_recoveries: int = 5
 
     def __post_init__(self) -> None:
         for name in ("setpoint_hz", "handover_s", "first_plan_lead_s", "cold_lead_s", "max_lead_s", "status_hz"):
@@ -167,6 +179,8 @@ class Stats:
     mission_start_s: float | None = None
     completed_s: float | None = None
     setpoint_max_jump_m: float = 0.0
+    recoveries: int = 0
+    stale_plans: int = 0  # results of requests made before a recovery: dropped
 
 
 def _within(vector: np.ndarray, limit: float) -> np.ndarray:
@@ -221,6 +235,11 @@ class FlightLoop:
         self._request_report_s = -math.inf
         self._last_setpoint: tuple[np.ndarray, np.ndarray, float] | None = None
         self._pending_anchor: Plan | None = None  # a late plan to warm-start the next request from
+        self._last_tick: float | None = None
+        self._last_gap_s = -math.inf  # when the stream or the link last had a gap
+        self._generation = 0  # bumped by each recovery; results of older requests are dropped
+        self._request_generation: dict[int, int] = {}
+        self._resuming = False  # after a recovery: the next plan starts at rest at the hold point
 
     # -------------------------------------------------------------- helpers
     @property
@@ -307,6 +326,11 @@ class FlightLoop:
 
     def _take(self, result: PlanResult, now: float) -> None:
         kind, req, plan = result.kind, result.request, result.plan
+        if self._request_generation.pop(id(req), self._generation) != self._generation:
+            self.stats.stale_plans += 1  # asked for before a recovery: the vehicle is elsewhere now
+            if kind is RequestKind.FIRST:
+                self._pending_first = False
+            return
         self.stats.latency_s.setdefault(kind.value, []).append(result.latency_s)
         if kind is RequestKind.FIRST:
             self.stats.first_plan_s = result.latency_s
@@ -342,7 +366,7 @@ class FlightLoop:
         if late_s > self.cfg.late_tolerance_s:
             self.stats.replans_late += kind is not RequestKind.FIRST
             if kind is RequestKind.FIRST:
-                # the vehicle hovers at rest at start_m until the first plan: a late one is re-timed
+                # the vehicle hovers at rest at its hold point until the first plan: a late one is re-timed
                 self.sink("event", text=f"first plan late by {late_s:.2f} s, re-timed", level="WARN")
                 plan = replace(plan, t0_s=now + 1.0 / self.cfg.setpoint_hz)
                 req = replace(req, t0_s=plan.t0_s)
@@ -371,7 +395,9 @@ class FlightLoop:
             self.stats.report_to_plan_s.append(plan.t0_s - self._request_report_s)
         if kind is RequestKind.FIRST:
             self._pending_first = False
-            self.stats.mission_start_s = plan.t0_s
+            self._resuming = False
+            if self.stats.mission_start_s is None:
+                self.stats.mission_start_s = plan.t0_s
             self._next_replan = plan.t0_s + self.mission.planner.replan_period_s
         self.sink("plan", plan=plan, request=req)
         left = plan.trajectory.duration_s
@@ -421,6 +447,12 @@ class FlightLoop:
         self._next_replan = now + self.mission.planner.replan_period_s
         req = self._request(start, t0)
         self._measured_request = req if measured else None  # one request is in flight at a time
+        self._send(kind, req, previous, now)
+
+    def _send(self, kind: RequestKind, req: PlanRequest, previous: Plan | None, now: float) -> None:
+        self._request_generation[id(req)] = self._generation
+        while len(self._request_generation) > 8:  # replaced in the executor's queue, never answered
+            self._request_generation.pop(next(iter(self._request_generation)))
         self.executor.submit(kind, req, previous, now)
 
     def _maybe_replan(self, now: float) -> None:
@@ -485,16 +517,27 @@ class FlightLoop:
             elif self._retry(now):
                 self.link.offboard()
         elif self.phase is Phase.FLY:
-            if self.plan is None and not self._pending_first and not self.executor.busy and now >= self._next_first:
-                start = KinematicState.at_rest(u.start_m)
+            if (
+                self.plan is None
+                and not self._pending_first
+                and not self.executor.busy
+                and now >= self._next_first
+                and (not self._resuming or self._settled())
+            ):
+                start = KinematicState.at_rest(self._hold_m if self._resuming else u.start_m)
                 self._pending_first = True
                 lead = self.lead_s(RequestKind.FIRST)
-                self.executor.submit(RequestKind.FIRST, self._request(start, now + lead), None, now)
+                self._send(RequestKind.FIRST, self._request(start, now + lead), None, now)
             self._stream(now)
             self._maybe_replan(now)
             if not t.in_offboard and since > 1.0:
-                self.sink("event", text="autopilot left offboard", level="WARN")
-                self._finish(ExitReason.ABORTED, now)
+                if now - self._last_gap_s <= 10.0 and self.stats.recoveries < self.cfg.max_recoveries:
+                    self._recover(now, f"autopilot left the external mode ({t.mode_name}) after a gap in the stream")
+                else:
+                    self.sink("event", text=f"autopilot left the external mode ({t.mode_name}): operator", level="WARN")
+                    self._finish(ExitReason.ABORTED, now)
+            elif self._far_off(now) and self.stats.recoveries < self.cfg.max_recoveries:
+                self._recover(now, f"vehicle more than {self.cfg.recover_error_m:g} m off the plan")
             elif self._done(now):
                 self.stats.completed_s = now
                 self.sink("event", text=f"mission complete in {self.mission_time(now):.1f} s")
@@ -514,6 +557,45 @@ class FlightLoop:
             elif t.mode is not FlightMode.LAND and self._retry(now):
                 self.link.land()
 
+    def _stop_point(self) -> np.ndarray:
+        """Where the vehicle comes to rest braking at the mission's acceleration, within the altitude band."""
+        t, u = self.link.telemetry, self.mission.uav
+        assert t.position_m is not None and t.velocity_m_s is not None
+        v = t.velocity_m_s
+        p = t.position_m + v * float(np.linalg.norm(v)) / (2.0 * u.max_accel_m_s2)
+        (x0, y0), (x1, y1) = u.geofence_m
+        return np.array(
+            [min(max(p[0], x0), x1), min(max(p[1], y0), y1), min(max(p[2], u.min_alt_m + 1.0), u.max_alt_m - 1.0)]
+        )
+
+    def _settled(self) -> bool:
+        t = self.link.telemetry
+        if t.position_m is None or t.velocity_m_s is None or self._hold_m is None:
+            return False
+        return bool(
+            np.linalg.norm(t.position_m - self._hold_m) <= self.cfg.settle_m
+            and np.linalg.norm(t.velocity_m_s) <= self.cfg.settle_m_s
+        )
+
+    def _far_off(self, now: float) -> bool:
+        t, plan = self.link.telemetry, self._plan_at(now)
+        if plan is None or t.position_m is None or now < plan.t0_s:
+            return False
+        here = plan.trajectory.sample(now - plan.t0_s).position_m
+        return bool(np.linalg.norm(t.position_m - here) > self.cfg.recover_error_m)
+
+    def _recover(self, now: float, why: str) -> None:
+        """Drop the plan, hold where the vehicle stops, re-enter the external mode and plan again from there."""
+        self.stats.recoveries += 1
+        self._generation += 1
+        self.sink("event", text=f"recovering: {why}; holding, then replanning from the vehicle", level="WARN")
+        self.plan, self.next_plans, self._pending_anchor, self._measured_request = None, [], None, None
+        self._pending_first, self._next_first, self._resuming = False, now, True
+        self._last_setpoint = None
+        if self.link.telemetry.position_m is not None and self.link.telemetry.velocity_m_s is not None:
+            self._hold_m = self._stop_point()
+        self._set_phase(Phase.FLY if self.link.telemetry.in_offboard else Phase.PRESTREAM, now)
+
     def _finish(self, reason: ExitReason, now: float) -> None:
         self.exit = reason
         self.sink("event", text=f"exit: {reason.value}", level="INFO" if reason is ExitReason.COMPLETED else "WARN")
@@ -530,6 +612,11 @@ class FlightLoop:
         """Advance the loop to ``now`` (seconds on the driver's clock)."""
         if not self._started:
             self.start(now)
+        gap_s = now - self._last_tick if self._last_tick is not None else 0.0
+        stalled = gap_s > self.cfg.stall_s
+        if stalled or not self.link.connected(now, 1.5):  # heartbeats come at 1 Hz
+            self._last_gap_s = now
+        self._last_tick = now
         self.link.poll(now)
         if self.drain(self.ingest, now):
             self._last_report_s = now
@@ -537,6 +624,8 @@ class FlightLoop:
             self._next_heartbeat = now + 1.0
             self.link.heartbeat()
         self._collect(now)
+        if stalled and self.phase is Phase.FLY and self.stats.recoveries < self.cfg.max_recoveries:
+            self._recover(now, f"the loop stalled for {gap_s:.1f} s")
         self._step_phase(now)
         if now >= self._next_status:
             self._next_status = now + 1.0 / self.cfg.status_hz
@@ -593,6 +682,8 @@ class FlightLoop:
             "setpoint_rate_hz": rate,
             "setpoint_max_gap_ms": float(gaps.max() * 1e3) if gaps.size else None,
             "setpoint_max_jump_m": s.setpoint_max_jump_m,
+            "recoveries": s.recoveries,
+            "stale_plans": s.stale_plans,
             "setpoint_jitter_p99_ms": float(np.percentile(np.abs(gaps - 1.0 / self.cfg.setpoint_hz), 99) * 1e3)
             if gaps.size
             else None,

@@ -1,0 +1,162 @@
+"""Flying ``corridor sitl`` from tests, and the independent checks of a flight (truth.jsonl, recordings)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import MISSIONS, mission_dict
+
+REFERENCE = MISSIONS / "reference.toml"
+
+
+def run_sitl(
+    out: Path, *extra: str, during=None, mission: Path = REFERENCE, timeout_s: float = 600.0
+) -> tuple[int, str]:
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "companion.cli",
+            "sitl",
+            str(mission),
+            "--out",
+            str(out),
+            "--time-limit-s",
+            "240",
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    worker = None
+    if during is not None:
+        worker = threading.Thread(target=during, args=(out,), daemon=True)
+        worker.start()
+    stdout, _ = proc.communicate(timeout=timeout_s)
+    if worker is not None:
+        worker.join(60)
+    return proc.returncode, stdout
+
+
+def truth_rows(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "truth.jsonl").read_text().splitlines()]
+
+
+def check_flight(out: Path, mission_path: Path = REFERENCE, max_gap_ms: float = 200.0) -> dict:
+    """Data, end point, obstacles, geofence, altitude and the setpoint stream, from truth.jsonl."""
+    mission = mission_dict(mission_path)
+    summary = json.loads((out / "summary.json").read_text())
+    companion = json.loads((out / "companion.json").read_text())
+    rows = truth_rows(out)
+    wall = np.array([r["wall_s"] for r in rows])
+    pos = np.array([r["position_m"] for r in rows])
+    vel = np.array([r["velocity_m_s"] for r in rows])
+    start, done = companion["mission_start_wall_s"], companion["completed_wall_s"]
+    window = (wall >= start) & (wall <= done)
+    # every node's data, by the simulator's radio
+    bits = rows[-1]["bits"]
+    for node, got in zip(mission["nodes"], bits, strict=True):
+        assert got >= node["data_bits"]
+    # at end_m, at rest, when the companion called it complete
+    k = int(np.searchsorted(wall, done))
+    assert np.linalg.norm(pos[k] - mission["uav"]["end_m"]) <= 2.0 and np.linalg.norm(vel[k]) < 0.5
+    # no obstacle incursion over the whole flight, no geofence or altitude violation in the mission
+    safe = mission["planner"]["safe_distance_m"]
+    for ob in mission["obstacles"]:
+        horiz = np.hypot(pos[:, 0] - ob["center_m"][0], pos[:, 1] - ob["center_m"][1])
+        assert not np.any((horiz < ob["radius_m"] + safe) & (pos[:, 2] < ob["height_m"] + safe)), ob["id"]
+    p = pos[window]
+    (x0, y0), (x1, y1) = mission["uav"]["geofence_m"]
+    assert np.all((p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1))
+    assert p[:, 2].min() >= mission["uav"]["min_alt_m"] and p[:, 2].max() <= mission["uav"]["max_alt_m"]
+    # the setpoint stream
+    assert summary["setpoint_rate_hz"] >= 20.0
+    assert summary["setpoint_max_gap_ms"] <= max_gap_ms
+    return summary
+
+
+def check_recordings(out: Path, summary: dict) -> None:
+    from rerun.chunk import RrdReader
+
+    ids = set()
+    entities: dict[str, dict[str, int]] = {}
+    timelines: set[str] = set()
+    for name in ("companion.rrd", "sim.rrd"):
+        reader = RrdReader(str(out / name))
+        (store,) = [s for s in reader.recordings()]
+        ids.add(store.recording_id)
+        rows: dict[str, int] = {}
+        for chunk in reader.stream().to_chunks():
+            rows[str(chunk.entity_path)] = rows.get(str(chunk.entity_path), 0) + chunk.num_rows
+            timelines |= set(chunk.timeline_names)
+        entities[name] = rows
+    assert len(ids) == 1  # one recording id for the flight
+    assert {"sim", "wall"} <= timelines
+    comp = entities["companion.rrd"]
+    for entity in (
+        "/world/obstacles/o1",
+        "/world/obstacles/o2",
+        "/world/obstacles/o3",
+        "/world/mission/start_end",
+        "/world/uav/pose",
+        "/world/uav/path",
+        "/world/plan",
+        "/world/initial_path",
+        "/world/corridor/n1",
+        "/world/reports/node/n1",
+        "/world/tracks/node/n1",
+        "/world/predictions/node/n1",
+        "/world/predictions/jammer/j1",
+        "/series/speed_m_s",
+        "/series/altitude_m",
+        "/series/energy",
+        "/series/replan_ms",
+        "/series/remaining_bits/n1",
+        "/series/rate_bps/n1",
+        "/events",
+    ):
+        assert comp.get(entity, 0) > 0, entity
+    samples = summary["telemetry_samples"]
+    assert comp["/world/uav/pose"] == pytest.approx(samples, rel=0.05)
+    sim = entities["sim.rrd"]
+    for entity in ("/world/truth/uav", "/world/truth/node/n1", "/world/truth/jammer/j1", "/world/truth/jammer/j2"):
+        assert sim.get(entity, 0) > 0, entity
+
+
+def wait_mission_time(out: Path, mission_time_s: float, timeout_s: float = 400.0, name: str = "reference") -> bool:
+    """Block until the companion's Zenoh status says the mission has run ``mission_time_s``."""
+    import zenoh
+
+    from companion.model import bus
+
+    cfg = out / "zenoh-hub.json5"
+    end = time.monotonic() + timeout_s
+    while not cfg.exists() and time.monotonic() < end:
+        time.sleep(0.1)
+    if not cfg.exists():
+        return False
+    port = json.loads(cfg.read_text())["listen"]["endpoints"][0].rsplit(":", 1)[1]
+    session = zenoh.open(bus.config(bus.Role.PEER, endpoint=f"tcp/127.0.0.1:{port}"))
+    latest: list[float] = [0.0]
+
+    def on(sample) -> None:
+        status = json.loads(sample.payload.to_bytes())
+        if status.get("phase") == "fly":
+            latest[0] = max(latest[0], float(status.get("mission_time_s") or 0.0))
+
+    sub = session.declare_subscriber(f"corridor/{name}/uav/*/status", on)
+    try:
+        while latest[0] < mission_time_s and time.monotonic() < end:
+            time.sleep(0.1)
+        return latest[0] >= mission_time_s
+    finally:
+        sub.undeclare()
+        session.close()

@@ -1,0 +1,140 @@
+"""The companion, unchanged, flies the real PX4 v1.16 SIH and ArduCopter 4.5.7 SITL (../shared/autopilots).
+
+``corridor sitl --autopilot px4|ardupilot`` starts the autopilot with its own
+physics, ``corridor world`` on its telemetry and ``corridor companion`` on its
+companion link; every check reads the autopilot's own position log (the world's
+truth.jsonl, from the autopilot's GLOBAL_POSITION_INT) with the same independent
+checks as the built-in SITL test. Each test uses its own SITL instance (ports),
+so they run side by side.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import MISSIONS
+from flights import check_flight, run_sitl, truth_rows, wait_mission_time
+
+from companion import autopilot_sitl
+from companion.flight.autopilots import AutopilotKind
+
+pytestmark = [pytest.mark.sitl, pytest.mark.slow, pytest.mark.autopilot]
+KINDS = [
+    pytest.param(
+        kind,
+        marks=pytest.mark.skipif(
+            not autopilot_sitl.available(AutopilotKind(kind)), reason=f"{kind} SITL not in ../shared/autopilots"
+        ),
+    )
+    for kind in ("px4", "ardupilot")
+]
+INSTANCE = {"complete": 1, "stop": 2, "refuse": 3}
+
+
+def fly(kind: str, out: Path, role: str, *extra: str, during=None, mission: Path = MISSIONS / "reference.toml"):
+    return run_sitl(
+        out,
+        "--autopilot",
+        kind,
+        "--instance",
+        str(INSTANCE[role]),
+        *extra,
+        during=during,
+        mission=mission,
+        timeout_s=900.0,
+    )
+
+
+def log_of(out: Path) -> str:
+    path = out / "companion.log"
+    return path.read_text() if path.exists() else ""
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_reference_mission_completes_and_lands(kind: str, tmp_path: Path) -> None:
+    out = tmp_path / kind
+    code, stdout = fly(kind, out, "complete")
+    assert code == 0, stdout + log_of(out)
+    summary = check_flight(out)
+    assert summary["completed"] and summary["autopilot"] == kind
+    assert summary["mission_time_s"] <= 1.5 * summary["lower_bound_s"] * 1.2
+    # the companion set the limits the plan needs, and put them back after landing
+    limits = summary["autopilot_limits"]
+    assert limits["policy"] == "set" and limits["restored"] and not limits["not_restored"]
+    speed_param = "MPC_XY_VEL_MAX" if kind == "px4" else "WPNAV_SPEED"
+    assert speed_param in limits["restored"]
+    # landing at the end: the autopilot's own log ends on the ground, disarmed, at the end point
+    rows = truth_rows(out)
+    last = rows[-1]
+    assert not last["armed"] and last["position_m"][2] < 1.0
+    assert np.hypot(last["position_m"][0] - 1000.0, last["position_m"][1] - 200.0) < 5.0
+
+
+def freeze_companion(out: Path, at_mission_s: float = 15.0, freeze_s: float = 4.0) -> None:
+    """SIGSTOP the companion mid-flight (its setpoints stop), SIGCONT it ``freeze_s`` later."""
+    assert wait_mission_time(out, at_mission_s)
+    pids = subprocess.run(
+        ["pgrep", "-f", f"companion.cli companion .*--out {out}"], capture_output=True, text=True
+    ).stdout.split()
+    assert len(pids) == 1, pids
+    pid = int(pids[0])
+    t_stop = time.time()
+    subprocess.run(["kill", "-STOP", str(pid)], check=True)
+    time.sleep(freeze_s)
+    subprocess.run(["kill", "-CONT", str(pid)], check=True)
+    (out / "freeze.json").write_text(json.dumps({"stop_wall_s": t_stop, "cont_wall_s": time.time()}))
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_setpoints_stopping_mid_flight(kind: str, tmp_path: Path) -> None:
+    out = tmp_path / kind
+    code, stdout = fly(kind, out, "stop", during=freeze_companion)
+    freeze = json.loads((out / "freeze.json").read_text())
+    rows = truth_rows(out)
+    wall = np.array([r["wall_s"] for r in rows])
+    pos = np.array([r["position_m"] for r in rows])
+    vel = np.array([r["velocity_m_s"] for r in rows])
+    during = (wall >= freeze["stop_wall_s"]) & (wall <= freeze["cont_wall_s"])
+    modes = [r["mode"] for r, d in zip(rows, during, strict=True) if d]
+    assert during.sum() > 50
+    alt0 = pos[during][0, 2]
+    if kind == "px4":
+        # PX4 leaves Offboard for Hold (COM_OBL_RC_ACT = 5, set by the companion) within ~COM_OF_LOSS_T
+        first_hold = next(
+            w for w, r in zip(wall, rows, strict=True) if w >= freeze["stop_wall_s"] and r["mode"] == "AUTO.LOITER"
+        )
+        assert first_hold - freeze["stop_wall_s"] < 2.5
+    else:
+        # ArduPilot stays in Guided, flies on for GUID_TIMEOUT (1 s, set by the companion), then holds
+        assert set(modes) == {"GUIDED"}
+        assert np.linalg.norm(vel[during][-1]) < 0.6 * np.linalg.norm(vel[during][0]) + 1.0
+    # either way it holds its altitude (it does not sink, as PX4's default Position fallback would without RC)
+    assert pos[during][:, 2].min() > alt0 - 5.0
+    # the companion noticed, recovered from where the vehicle was and completed with all data
+    assert code == 0, stdout + log_of(out)
+    summary = check_flight(out, max_gap_ms=(freeze["cont_wall_s"] - freeze["stop_wall_s"]) * 1e3 + 200.0)
+    assert summary["recoveries"] >= 1 and summary["completed"]
+    assert "recovering" in log_of(out)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_refused_limit_parameter(kind: str, tmp_path: Path) -> None:
+    """With ``[autopilot] limits = "refuse"``, the autopilot's default speed limit stops the start, by name."""
+    text = (MISSIONS / "reference.toml").read_text().replace("[planner]", '[autopilot]\nlimits = "refuse"\n\n[planner]')
+    mission = tmp_path / "reference-refuse.toml"
+    mission.write_text(text)
+    out = tmp_path / kind
+    code, stdout = fly(kind, out, "refuse", mission=mission)
+    assert code != 0, stdout
+    log = log_of(out)
+    param = "MPC_XY_VEL_MAX = 12 m/s" if kind == "px4" else "WPNAV_SPEED = 10 m/s"
+    lines = [line for line in log.splitlines() if line.startswith("corridor: refused:")]
+    assert len(lines) == 1 and param in lines[0] and "horizontal speed 25 m/s" in lines[0], log
+    # nothing was flown: never armed
+    rows = truth_rows(out) if (out / "truth.jsonl").exists() else []
+    assert not any(r["armed"] for r in rows)
