@@ -15,6 +15,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion.model.mission import Mission
+from sim.auto import (
+    DO_CHANGE_SPEED,
+    NAV_LAND,
+    NAV_RETURN_TO_LAUNCH,
+    NAV_TAKEOFF,
+    NAV_WAYPOINT,
+    Geofence,
+    MissionItem,
+)
 from sim.vehicle import (
     ControllerState,
     Limits,
@@ -44,6 +53,8 @@ class Mode(enum.Enum):
     HOLD = (4, 3)  # AUTO.LOITER
     TAKEOFF = (4, 2)  # AUTO.TAKEOFF
     LAND = (4, 6)  # AUTO.LAND
+    MISSION = (4, 4)  # AUTO.MISSION
+    RTL = (4, 5)  # AUTO.RTL
     OFFBOARD = (6, 0)
 
     @property
@@ -95,6 +106,11 @@ DEFAULT_PARAMS = {
     "MPC_TILTMAX_AIR": 60.0,
     "COM_OBL_RC_ACT": 5.0,  # Hold on a lost offboard stream (the simulator always holds)
     "BAT_CRIT_THR": 0.07,
+    "MPC_XY_CRUISE": 10.0,  # speed of the automatic modes (mission, go-to, return)
+    "NAV_ACC_RAD": 2.0,  # a waypoint is reached within this horizontal distance
+    "RTL_RETURN_ALT": 30.0,  # return at least this high above home
+    "GF_ACTION": 2.0,  # on a geofence breach: 0 none, 1 warning, 2 hold, 3 return, 4 terminate, 5 land
+    "GF_PREDICT": 1.0,  # act on where the vehicle would stop braking now, not where it is
 }
 
 
@@ -125,6 +141,13 @@ class Autopilot:
         self.has_flown = False
         self.statustexts: list[tuple[Severity, str]] = []
         self.events: list[str] = []  # mode and arming changes, for the adapter to announce at once
+        self.mission_items: list[MissionItem] = []
+        self.mission_current = 0
+        self.reached: list[int] = []  # mission items reached, for MISSION_ITEM_REACHED
+        self.fence = Geofence()
+        self.fence_breached = False
+        self.cruise_m_s = self.params["MPC_XY_CRUISE"]
+        self._rtl_climbed = False
 
     # ----------------------------------------------------------------- status
     @property
@@ -220,6 +243,39 @@ class Autopilot:
         self.hold_m = self.state.position_m.copy()
         return Result.ACCEPTED
 
+    def goto(self, position_m: np.ndarray) -> Result:
+        """MAV_CMD_DO_REPOSITION: fly to ``position_m`` (ENU) and hold there (PX4 switches to Hold)."""
+        if not self.armed or not self.in_air:
+            self._say(Severity.WARNING, "Reposition denied: not flying")
+            return Result.TEMPORARILY_REJECTED
+        self._set_mode(Mode.HOLD)
+        self.hold_m = np.asarray(position_m, dtype=float).copy()
+        return Result.ACCEPTED
+
+    def start_mission(self, first: int | None = None) -> Result:
+        if not self.mission_items:
+            self._say(Severity.WARNING, "Mission rejected: no mission")
+            return Result.DENIED
+        if not self.armed:
+            return Result.TEMPORARILY_REJECTED
+        if first is not None:
+            self.mission_current = min(max(first, 0), len(self.mission_items) - 1)
+        elif self.mission_current >= len(self.mission_items):
+            self.mission_current = 0
+        self._set_mode(Mode.MISSION)
+        return Result.ACCEPTED
+
+    def set_mission(self, items: list[MissionItem]) -> None:
+        self.mission_items = list(items)
+        self.mission_current = 0
+
+    def return_to_launch(self) -> Result:
+        if not self.armed:
+            return Result.TEMPORARILY_REJECTED
+        self._rtl_climbed = False
+        self._set_mode(Mode.RTL)
+        return Result.ACCEPTED
+
     def set_px4_mode(self, main: int, sub: int) -> Result:
         mode = Mode.from_px4(main, sub)
         if mode is None:
@@ -235,8 +291,96 @@ class Autopilot:
             return self.takeoff()
         if mode is Mode.LAND:
             return self.land()
+        if mode is Mode.MISSION:
+            return self.start_mission()
+        if mode is Mode.RTL:
+            return self.return_to_launch()
         self._set_mode(mode)
         return Result.ACCEPTED
+
+    # ------------------------------------------------------- automatic modes
+    def _mission_step(self) -> None:
+        """Advance through the mission: fly to each item's position, act on commands, Hold after the last."""
+        items = self.mission_items
+        while self.mission_current < len(items):
+            item = items[self.mission_current]
+            if item.command == DO_CHANGE_SPEED:
+                if item.param2 > 0:
+                    self.cruise_m_s = float(item.param2)
+                self._reach(item.seq)
+                continue
+            if item.command == NAV_RETURN_TO_LAUNCH:
+                self._reach(item.seq)
+                self.return_to_launch()
+                return
+            target = item.position_m(self.mission.origin, self.home_m)
+            here = self.state.position_m
+            if item.command == NAV_TAKEOFF:
+                z = self.home_m[2] + item.z if target is None else target[2]
+                self.hold_m = np.array([here[0], here[1], z])
+                if abs(here[2] - z) < 0.5:
+                    self._reach(item.seq)
+                    continue
+                return
+            if target is None:  # an item this simulator does not fly: skip it, as PX4 skips unsupported ones
+                self._reach(item.seq)
+                continue
+            if item.command == NAV_LAND:
+                self.hold_m = np.array([target[0], target[1], here[2]])
+                if np.hypot(*(here[:2] - target[:2])) < self.params["NAV_ACC_RAD"]:
+                    self._reach(item.seq)
+                    self.land()
+                return
+            self.hold_m = target
+            if item.command == NAV_WAYPOINT and (
+                np.hypot(*(here[:2] - target[:2])) < (item.param2 if item.param2 > 0 else self.params["NAV_ACC_RAD"])
+                and abs(here[2] - target[2]) < 1.0
+            ):
+                self._reach(item.seq)
+                continue
+            return
+        self._say(Severity.INFO, "Mission finished, loitering")
+        self._set_mode(Mode.HOLD)
+
+    def _reach(self, seq: int) -> None:
+        self.reached.append(seq)
+        self.mission_current += 1
+
+    def _rtl_step(self) -> None:
+        """Climb to RTL_RETURN_ALT above home if lower, fly home at that height, then land."""
+        here, home = self.state.position_m, self.home_m
+        z = max(here[2], home[2] + self.params["RTL_RETURN_ALT"]) if not self._rtl_climbed else self.hold_m[2]
+        if not self._rtl_climbed:
+            self.hold_m = np.array([here[0], here[1], z])
+            if abs(here[2] - z) < 1.0:
+                self._rtl_climbed = True
+                self.hold_m = np.array([home[0], home[1], z])
+            return
+        self.hold_m = np.array([home[0], home[1], z])
+        if np.hypot(*(here[:2] - home[:2])) < self.params["NAV_ACC_RAD"]:
+            self._say(Severity.INFO, "RTL: landing at home")
+            self.land()
+
+    def _check_fence(self) -> None:
+        """GF_ACTION on a breach of the uploaded geofence (once per breach)."""
+        if self.fence.empty or not self.in_air:
+            return
+        p, v = self.state.position_m, self.state.velocity_m_s
+        if self.params["GF_PREDICT"] >= 1.0:
+            p = p + v * float(np.linalg.norm(v)) / (2.0 * self.params["MPC_ACC_HOR_MAX"])
+        breached = self.fence.breached(p)
+        if breached and not self.fence_breached:
+            action = int(self.params["GF_ACTION"])
+            self._say(Severity.CRITICAL, "Geofence violated")
+            if action == 2:
+                self._set_mode(Mode.HOLD)
+            elif action == 3:
+                self.return_to_launch()
+            elif action == 4:
+                self.disarm(force=True)
+            elif action == 5:
+                self.land()
+        self.fence_breached = breached
 
     def set_param(self, name: str, value: float) -> bool:
         if name not in self.params or not math.isfinite(value):
@@ -265,7 +409,14 @@ class Autopilot:
         if self.mode is Mode.OFFBOARD and not self.offboard_fresh(now_s):
             self._set_mode(Mode.HOLD)
             self._say(Severity.CRITICAL, "Failsafe: offboard lost, holding")
+        self._check_fence()
         lim = self._limits()
+        if self.mode in (Mode.MISSION, Mode.RTL) or (self.mode is Mode.HOLD and self.in_air):
+            lim = Limits(min(self.cruise_m_s, lim.max_speed_m_s), lim.max_accel_m_s2)
+        if self.mode is Mode.MISSION:
+            self._mission_step()
+        if self.mode is Mode.RTL:
+            self._rtl_step()
         if self.mode is Mode.OFFBOARD and self.offboard_sp is not None:
             sp = self.offboard_sp
         elif self.mode is Mode.TAKEOFF:
@@ -282,6 +433,10 @@ class Autopilot:
             height = self.state.position_m[2] - self.state.ground_z_m
             descent = self.params["MPC_Z_V_AUTO_DN" if height > self.params["MPC_LAND_ALT2"] else "MPC_LAND_SPEED"]
             lim = Limits(lim.max_speed_m_s, lim.max_accel_m_s2, self.params["MPC_TKO_SPEED"], descent)
+        elif self.mode in (Mode.MISSION, Mode.RTL):
+            sp = Setpoint(position_m=self.hold_m)
+            if self.mode is Mode.MISSION and self.state.position_m[2] < self.hold_m[2] - 1.0 and not self.in_air:
+                lim = Limits(lim.max_speed_m_s, lim.max_accel_m_s2, self.params["MPC_TKO_SPEED"])
         else:
             sp = Setpoint(position_m=self.hold_m)
         if not self.in_air and self.mode in (Mode.HOLD,) and self.hold_m[2] <= self.state.ground_z_m + 0.1:

@@ -23,6 +23,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from companion.model import frames
 from sim.autopilot import Autopilot, Mode, Result, Severity
+from sim.mission_protocol import MissionProtocol
 from sim.vehicle import Setpoint
 
 log = logging.getLogger(__name__)
@@ -31,7 +32,7 @@ SYSTEM_ID, COMPONENT_ID = 1, 1
 MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4 = 2, 12
 MAV_STATE_STANDBY, MAV_STATE_ACTIVE = 3, 4
 MODE_FLAG_CUSTOM, MODE_FLAG_AUTO, MODE_FLAG_GUIDED, MODE_FLAG_STABILIZE, MODE_FLAG_ARMED = 1, 4, 8, 16, 128
-MAV_FRAME_LOCAL_NED = 1
+MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_NED, MAV_FRAME_BODY_OFFSET_NED = 1, 8, 9
 # SET_POSITION_TARGET type_mask bits
 IGNORE_POS, IGNORE_VEL, IGNORE_ACC = 0x007, 0x038, 0x1C0
 FORCE_SET, IGNORE_YAW, IGNORE_YAW_RATE = 0x200, 0x400, 0x800
@@ -45,6 +46,8 @@ CAPABILITIES = (
     | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
     | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
     | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
 )
 #: Default stream rates, Hz (PX4's onboard/normal profile ballpark).
 DEFAULT_RATES_HZ = {
@@ -59,6 +62,7 @@ DEFAULT_RATES_HZ = {
     mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
     mavlink.MAVLINK_MSG_ID_HOME_POSITION: 1.0,
     mavlink.MAVLINK_MSG_ID_VFR_HUD: 4.0,
+    mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
 }
 SETPOINT_LIMITS = {"position_m": 1e6, "velocity_m_s": 200.0, "acceleration_m_s2": 100.0}
 
@@ -130,6 +134,7 @@ class MavlinkServer:
         self.counters = Counters()
         self._warned: dict[str, float] = {}
         self._mav = mavlink.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
+        self.missions = MissionProtocol(autopilot, self._mav, SYSTEM_ID, COMPONENT_ID)
         self._boot_wall = time.time()
 
     # -------------------------------------------------------------- receiving
@@ -164,13 +169,8 @@ class MavlinkServer:
                     self._ack(link, msg, mavlink.MAV_CMD_DO_SET_MODE, result)
             elif kind in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
                 self._param(link, msg, kind, now_s)
-            elif kind == "MISSION_REQUEST_LIST":
-                if msg.target_system in (0, SYSTEM_ID):
-                    link.send(
-                        self._mav.mission_count_encode(
-                            msg.get_srcSystem(), msg.get_srcComponent(), 0, getattr(msg, "mission_type", 0)
-                        )
-                    )
+            elif kind.startswith("MISSION_"):
+                self.missions.handle(link, msg, now_s)
             elif kind == "PING":
                 if msg.target_system == 0:
                     link.send(
@@ -189,10 +189,12 @@ class MavlinkServer:
         if msg.target_system not in (0, SYSTEM_ID) or msg.target_component not in (0, COMPONENT_ID):
             return
         cmd = msg.command
+        frame = mavlink.MAV_FRAME_GLOBAL
         if msg.get_type() == "COMMAND_LONG":
             p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
-        else:
-            p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z]
+        else:  # COMMAND_INT: x, y are degrees × 1e7 in global frames
+            frame = msg.frame
+            p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.x * 1e-7, msg.y * 1e-7, msg.z]
         result = Result.UNSUPPORTED
         if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             if p[0] == 1.0:
@@ -208,6 +210,18 @@ class MavlinkServer:
             result = self.ap.takeoff(alt)
         elif cmd == mavlink.MAV_CMD_NAV_LAND:
             result = self.ap.land()
+        elif cmd == mavlink.MAV_CMD_DO_REPOSITION:
+            result = self._reposition(p, frame)
+        elif cmd == mavlink.MAV_CMD_MISSION_START:
+            result = self.ap.start_mission(_int(p[0]) if _finite(p[0]) and p[0] > 0 else None)
+        elif cmd == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            result = self.ap.return_to_launch()
+        elif cmd == mavlink.MAV_CMD_DO_SET_MISSION_CURRENT:
+            if _finite(p[0]) and 0 <= p[0] < len(self.ap.mission_items):
+                self.ap.mission_current = _int(p[0])
+                result = Result.ACCEPTED
+            else:
+                result = Result.DENIED
         elif cmd == mavlink.MAV_CMD_DO_SET_MODE:
             if _finite(p[0], p[1]) and _int(p[0]) & MODE_FLAG_CUSTOM:
                 result = self.ap.set_px4_mode(_int(p[1]), _int(p[2]) if _finite(p[2]) else 0)
@@ -241,10 +255,27 @@ class MavlinkServer:
             return
         self._ack(link, msg, cmd, result)
 
+    def _reposition(self, p: list[float], frame: int) -> Result:
+        """DO_REPOSITION: lat/lon (NaN: stay), altitude AMSL or relative to home by ``frame`` (NaN: keep)."""
+        here = self.ap.state.position_m
+        lat0, lon0, alt0 = frames.enu_to_geodetic(self.ap.mission.origin, here)
+        lat = p[4] if _finite(p[4]) else lat0
+        lon = p[5] if _finite(p[5]) else lon0
+        if not _finite(p[6]):
+            alt = alt0
+        elif frame in (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+            alt = self.ap.mission.origin.alt_m + self.ap.home_m[2] + p[6]
+        else:
+            alt = p[6]
+        if not _finite(lat, lon, alt) or not (-90 <= lat <= 90 and -180 <= lon <= 180):
+            return Result.DENIED
+        return self.ap.goto(frames.geodetic_to_enu(self.ap.mission.origin, lat, lon, alt))
+
     def _setpoint(self, msg: Any, now_s: float) -> None:
         if msg.target_system not in (0, SYSTEM_ID):
             return
-        if msg.coordinate_frame != MAV_FRAME_LOCAL_NED:
+        body = msg.coordinate_frame in (MAV_FRAME_BODY_NED, MAV_FRAME_BODY_OFFSET_NED)
+        if msg.coordinate_frame != MAV_FRAME_LOCAL_NED and not body:
             self._reject("setpoint_frame", f"Setpoint frame {msg.coordinate_frame} unsupported", now_s)
             return
         mask = msg.type_mask
@@ -257,10 +288,20 @@ class MavlinkServer:
         vel = np.array([msg.vx, msg.vy, msg.vz]) if use_vel else None
         acc = np.array([msg.afx, msg.afy, msg.afz]) if use_acc else None
         yaw = None if mask & IGNORE_YAW else msg.yaw
+        yaw_rate = None if mask & IGNORE_YAW_RATE else msg.yaw_rate
+        if body:  # PX4: body-frame (forward, right, down) vectors turned by the vehicle's heading
+            psi = frames.yaw_enu_to_ned(self.ap.state.yaw_rad)
+            turn = np.array([[math.cos(psi), -math.sin(psi), 0.0], [math.sin(psi), math.cos(psi), 0.0], [0, 0, 1.0]])
+            if pos is not None:  # BODY_OFFSET_NED / BODY_NED positions are offsets from the vehicle
+                pos = frames.enu_to_ned(self.ap.state.position_m) + turn @ pos
+            vel = None if vel is None else turn @ vel
+            acc = None if acc is None else turn @ acc
         for name, value in (("position_m", pos), ("velocity_m_s", vel), ("acceleration_m_s2", acc)):
             if value is not None and (not np.all(np.isfinite(value)) or np.abs(value).max() > SETPOINT_LIMITS[name]):
                 self._reject("setpoint_value", "Setpoint with non-finite or out-of-range values", now_s)
                 return
+        if yaw_rate is not None and not _finite(yaw_rate):
+            yaw_rate = None
         if yaw is not None and not _finite(yaw):
             self._reject("setpoint_value", "Setpoint with non-finite yaw", now_s)
             return
@@ -269,6 +310,7 @@ class MavlinkServer:
             velocity_m_s=None if vel is None else frames.ned_to_enu(vel),
             acceleration_m_s2=None if acc is None else frames.ned_to_enu(acc),
             yaw_rad=None if yaw is None else frames.yaw_ned_to_enu(yaw),
+            yaw_rate_rad_s=None if yaw_rate is None else -float(yaw_rate),  # NED yaw rate is clockwise
         )
         self.ap.offboard_setpoint(sp, now_s)
 
@@ -310,6 +352,9 @@ class MavlinkServer:
             self.ap.events.clear()
             self.broadcast(self._message(mavlink.MAVLINK_MSG_ID_HEARTBEAT, now_s))
             self.next_due[mavlink.MAVLINK_MSG_ID_HEARTBEAT] = now_s + self.intervals_s[mavlink.MAVLINK_MSG_ID_HEARTBEAT]
+        for msg in self.missions.reached():
+            self.broadcast(msg)
+        self.missions.expire(now_s)
         for severity, text in self.ap.statustexts:
             self.broadcast(self._mav.statustext_encode(int(severity), text.encode()[:50]))
         self.ap.statustexts.clear()
@@ -428,6 +473,8 @@ class MavlinkServer:
             return self._mav.autopilot_version_encode(
                 CAPABILITIES, sw, sw, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0x1234
             )
+        if mid == mavlink.MAVLINK_MSG_ID_MISSION_CURRENT:
+            return self.missions.current()
         if mid == mavlink.MAVLINK_MSG_ID_PROTOCOL_VERSION:
             return None
         return None

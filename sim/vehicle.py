@@ -132,6 +132,7 @@ class Setpoint:
     velocity_m_s: np.ndarray | None = None
     acceleration_m_s2: np.ndarray | None = None
     yaw_rad: float | None = None
+    yaw_rate_rad_s: float | None = None  # used when yaw_rad is None
 
 
 @dataclass(frozen=True)
@@ -197,7 +198,12 @@ def control(
     if not saturated and not state.on_ground:  # anti-windup: integrate only when not saturated
         integral = np.clip(integral + gains.velocity_integral_per_s2 * v_err * dt_s, -2.0, 2.0)
     thrust = a_sp + GRAVITY_M_S2 * UP + params.drag_per_s * state.velocity_m_s
-    yaw = state.yaw_rad if sp.yaw_rad is None else float(sp.yaw_rad)
+    if sp.yaw_rad is not None:
+        yaw = float(sp.yaw_rad)
+    elif sp.yaw_rate_rad_s is not None:
+        yaw = state.yaw_rad + float(sp.yaw_rate_rad_s) * dt_s
+    else:
+        yaw = state.yaw_rad
     return ThrustCommand(thrust, yaw), replace(ctrl, integral_m_s2=integral)
 
 
