@@ -282,6 +282,9 @@ class Autopilot:
             self._say(Severity.WARNING, f"Mode {main}.{sub} not supported")
             return Result.DENIED
         if mode is Mode.OFFBOARD:
+            if not self.armed:  # PX4 takes Offboard on the ground as the intended mode; arming then needs a stream
+                self._set_mode(mode)
+                return Result.ACCEPTED
             if not self.offboard_fresh(self.time_s):
                 self._say(Severity.WARNING, "Offboard denied: no setpoint stream")
                 return Result.TEMPORARILY_REJECTED
