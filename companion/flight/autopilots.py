@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import Enum
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -86,6 +86,7 @@ def required_si(limit: Limit, max_speed_m_s: float, max_accel_m_s2: float) -> fl
     return max_speed_m_s
 
 
+@runtime_checkable
 class AutopilotProfile(Protocol):
     """The plug-in boundary between the loop and an autopilot."""
 
