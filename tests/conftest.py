@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import os
 import sys
 import tomllib
 from pathlib import Path
@@ -23,3 +24,14 @@ def mission_dict(path: Path, node_power_mw: float | None = None) -> dict:
         for node in data["nodes"]:
             node["power_mw"] = node_power_mw
     return data
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """With CORRIDOR_NO_SKIPS=1 (``.ci/run`` sets it, having installed every component), a skip is a failure."""
+    outcome = yield
+    report = outcome.get_result()
+    if report.skipped and os.environ.get("CORRIDOR_NO_SKIPS") == "1" and not hasattr(report, "wasxfail"):
+        report.outcome = "failed"
+        reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+        report.longrepr = f"skipped in CI, where every component is installed: {reason}"
