@@ -12,12 +12,11 @@ import logging
 import threading
 import time
 from pathlib import Path
-from typing import Any
 
 from companion.model import bus
 from companion.model.mission import Mission
 from sim.autopilot import Autopilot
-from sim.feed import VehicleSample, WorldFeed
+from sim.feed import VehicleSample, WorldFeed, open_recorder, zenoh_publish
 from sim.mavlink_server import Link, MavlinkServer
 
 log = logging.getLogger(__name__)
@@ -61,20 +60,8 @@ class Simulator:
             link.open()
         server = MavlinkServer(self.autopilot, links)
         session = zenoh.open(bus.config(bus.Role.PEER, self.zenoh_config, self.zenoh_endpoint))
-        publishers: dict[str, Any] = {}
-
-        def publish(key: str, payload: dict) -> None:
-            if key not in publishers:
-                publishers[key] = session.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_JSON)
-            publishers[key].put(bus.encode(payload))
-
-        recorder = None
-        if self.rerun_out is not None:
-            from companion.flight.recording import Recorder
-
-            recorder = Recorder(self.rerun_out, self.recording_id or "sim")
-            recorder.open()
-            recorder.mission(self.mission)
+        publish = zenoh_publish(session)
+        recorder = open_recorder(self.rerun_out, self.recording_id, self.mission)
         feed = WorldFeed(self.mission, publish, recorder, self.epoch_s, keep_truth=self.truth_out is not None)
         self.feed = feed
         t0 = time.monotonic()

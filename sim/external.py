@@ -32,7 +32,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from companion.flight.autopilots import profile_for_heartbeat
 from companion.model import bus, frames
 from companion.model.mission import Mission
-from sim.feed import VehicleSample, WorldFeed
+from sim.feed import VehicleSample, WorldFeed, open_recorder, zenoh_publish
 
 log = logging.getLogger(__name__)
 
@@ -167,20 +167,8 @@ class ExternalWorld:
         if tap.conn is None:
             return
         session = zenoh.open(bus.config(bus.Role.PEER, self.zenoh_config))
-        publishers: dict[str, Any] = {}
-
-        def publish(key: str, payload: dict) -> None:
-            if key not in publishers:
-                publishers[key] = session.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_JSON)
-            publishers[key].put(bus.encode(payload))
-
-        recorder = None
-        if self.rerun_out is not None:
-            from companion.flight.recording import Recorder
-
-            recorder = Recorder(self.rerun_out, self.recording_id or "sim")
-            recorder.open()
-            recorder.mission(self.mission)
+        publish = zenoh_publish(session)
+        recorder = open_recorder(self.rerun_out, self.recording_id, self.mission)
         feed = self.feed = WorldFeed(
             self.mission, publish, recorder, self.epoch_s, keep_truth=self.truth_out is not None
         )

@@ -114,3 +114,29 @@ class WorldFeed:
         with path.open("w", encoding="utf-8") as fh:
             for row in self.truth:
                 fh.write(json.dumps(row) + "\n")
+
+
+def zenoh_publish(session: Any) -> Callable[[str, dict], None]:
+    """A ``publish(key, payload)`` on a Zenoh session, one declared publisher per key."""
+    import zenoh
+
+    publishers: dict[str, Any] = {}
+
+    def publish(key: str, payload: dict) -> None:
+        if key not in publishers:
+            publishers[key] = session.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_JSON)
+        publishers[key].put(bus.encode(payload))
+
+    return publish
+
+
+def open_recorder(path: Path | None, recording_id: str | None, mission: Mission) -> Any:
+    """The world's Rerun recorder (the companion's schema and blueprint), opened, or None without a path."""
+    if path is None:
+        return None
+    from companion.flight.recording import Recorder
+
+    recorder = Recorder(path, recording_id or "sim")
+    recorder.open()
+    recorder.mission(mission)
+    return recorder

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import MISSIONS
+from mavsdk_util import first as _first
 from simproc import SimProcess
 
 from companion.model import frames
@@ -25,16 +26,6 @@ from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync  # noqa:
 
 CORNERS = [(40.0, 0.0), (40.0, 40.0), (0.0, 40.0), (0.0, 0.0)]
 ALT = 15.0
-
-
-async def _first(gen, cond=lambda _: True, timeout_s: float = 30.0):
-    async def run():
-        async for item in gen:
-            if cond(item):
-                return item
-        return None
-
-    return await asyncio.wait_for(run(), timeout_s)
 
 
 async def _fly(port: int) -> dict:

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import MISSIONS
+from mavsdk_util import first as _first
 from simproc import SimProcess
 
 from companion.model import frames
@@ -37,16 +38,6 @@ ALT = 20.0
 def geo(north_m: float, east_m: float, up_m: float = 0.0) -> tuple[float, float, float]:
     """(lat, lon, alt AMSL) of a point given north/east/up of home."""
     return frames.enu_to_geodetic(MISSION.origin, (east_m, north_m, up_m))
-
-
-async def _first(gen, cond=lambda _: True, timeout_s: float = 60.0):
-    async def run():
-        async for item in gen:
-            if cond(item):
-                return item
-        return None
-
-    return await asyncio.wait_for(run(), timeout_s)
 
 
 async def _airborne(port: int):
