@@ -180,7 +180,14 @@ def run(
             except ValueError:  # NaN in a payload: not sent
                 log.debug("payload for %s not encodable", key)
 
-        prepared = limits.prepare(link, mission, time.time, time.sleep, timeout_s=link_wait_s)
+        try:
+            prepared = limits.prepare(link, mission, time.time, time.sleep, timeout_s=link_wait_s)
+        except limits.NoAutopilot as exc:
+            log.error("%s", exc)
+            summary = {"mission": mission.name, "planner": planner_name, "exit": ExitReason.LINK_LOST.value}
+            summary["completed"] = False
+            (out_dir / "companion.json").write_text(json.dumps(summary, indent=1) + "\n")
+            return ExitReason.LINK_LOST, summary
         for note in prepared.notes:
             recorder.event(note)
         mission = prepared.mission

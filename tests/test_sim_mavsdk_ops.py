@@ -112,6 +112,12 @@ async def _mission(port: int) -> dict:
     downloaded = await mission.download_mission()
     await mission.start_mission()
     await _first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.MISSION, 5.0)
+    await _first(mission.subscribe_mission_progress(), lambda p: p.current >= 1)
+    await mission.pause_mission()  # PX4: Hold where it is
+    paused = await _first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD, 5.0)
+    await asyncio.sleep(3.0)
+    speed_paused = np.linalg.norm([(await tel.velocity_ned()).north_m_s, (await tel.velocity_ned()).east_m_s])
+    await mission.start_mission()  # resumes at the current item
     progress = []
     async for p in mission.subscribe_mission_progress():
         progress.append((p.current, p.total))
@@ -121,7 +127,15 @@ async def _mission(port: int) -> dict:
     await mission.clear_mission()
     after_clear = await mission.download_mission()
     await sdk.__aexit__(None, None, None)
-    return {"down": downloaded, "progress": progress, "finished": finished, "cleared": after_clear, "legs": legs}
+    return {
+        "down": downloaded,
+        "progress": progress,
+        "finished": finished,
+        "cleared": after_clear,
+        "legs": legs,
+        "paused": paused,
+        "speed_paused": speed_paused,
+    }
 
 
 def test_mission_upload_download_start_progress_clear(tmp_path: Path) -> None:
@@ -134,6 +148,7 @@ def test_mission_upload_download_start_progress_clear(tmp_path: Path) -> None:
         assert item.latitude_deg == pytest.approx(lat, abs=1e-6) and item.longitude_deg == pytest.approx(lon, abs=1e-6)
         assert item.relative_altitude_m == pytest.approx(25.0, abs=0.01)
     assert out["finished"] and out["progress"][-1] == (3, 3)
+    assert out["paused"] == FlightMode.HOLD and out["speed_paused"] < 0.5  # paused: holding still
     assert not out["cleared"].mission_items
     _wall, ned, modes = _truth_ned(sim)
     assert "MISSION" in modes

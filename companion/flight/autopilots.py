@@ -103,6 +103,9 @@ class AutopilotProfile(Protocol):
     param_bytewise: bool
     #: MAVLink message ids and rates (Hz) the companion requests with SET_MESSAGE_INTERVAL.
     streams: tuple[tuple[int, float], ...]
+    #: SET_POSITION_TARGET_LOCAL_NED frame and type_mask (ArduPilot ignores a group unless all three axes are set).
+    setpoint_frame: int
+    setpoint_mask: int
     limit_params: tuple[LimitParam, ...]
     required_params: tuple[RequiredParam, ...]
     #: What the autopilot does when the setpoint stream stops (for logs and docs).
@@ -122,6 +125,8 @@ class AutopilotProfile(Protocol):
     land_by_mode: bool
 
 
+#: type_mask: position, velocity and acceleration used (all three axes of each); yaw and yaw rate ignored.
+MASK_POS_VEL_ACC = 0x0C00
 _STREAMS = (
     (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 50.0),
     (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 10.0),
@@ -156,6 +161,8 @@ class Px4Profile:
     prestream_s: float = 1.0
     param_bytewise: bool = True
     streams: tuple[tuple[int, float], ...] = _STREAMS
+    setpoint_frame: int = mavlink.MAV_FRAME_LOCAL_NED
+    setpoint_mask: int = MASK_POS_VEL_ACC
     limit_params: tuple[LimitParam, ...] = (
         LimitParam("MPC_XY_VEL_MAX", Limit.HORIZONTAL_SPEED),
         LimitParam("MPC_Z_VEL_MAX_UP", Limit.CLIMB_SPEED),
@@ -214,6 +221,8 @@ class ArduPilotProfile:
     prestream_s: float = 0.0
     param_bytewise: bool = False
     streams: tuple[tuple[int, float], ...] = _STREAMS
+    setpoint_frame: int = mavlink.MAV_FRAME_LOCAL_NED
+    setpoint_mask: int = MASK_POS_VEL_ACC
     limit_params: tuple[LimitParam, ...] = (
         LimitParam("WPNAV_SPEED", Limit.HORIZONTAL_SPEED, 0.01),
         LimitParam("WPNAV_SPEED_UP", Limit.CLIMB_SPEED, 0.01),

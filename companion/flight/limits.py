@@ -38,6 +38,10 @@ class LimitsRefused(RuntimeError):
     """The autopilot cannot fly the plan under the chosen policy; the message names the parameter."""
 
 
+class NoAutopilot(RuntimeError):
+    """No autopilot HEARTBEAT within the wait."""
+
+
 @dataclass(frozen=True)
 class Shortfall:
     """One parameter whose value (SI, degrees for tilt) is below what the plan needs."""
@@ -165,8 +169,13 @@ def prepare(
 ) -> Prepared:
     """Wait for the autopilot, read its limits and apply the mission's policy. Raises :class:`LimitsRefused`."""
     d = _Driver(link, clock, sleep)
-    if not d.wait(lambda: link.profile is not None and link.connected(clock()), timeout_s):  # type: ignore[attr-defined]
-        raise LimitsRefused(f"no autopilot HEARTBEAT on {link.url} within {timeout_s:.0f} s")  # type: ignore[attr-defined]
+    url = link.url  # type: ignore[attr-defined]
+    start = clock()
+    while not d.wait(lambda: link.profile is not None and link.connected(clock()), 5.0):  # type: ignore[attr-defined]
+        waited = clock() - start
+        if waited >= timeout_s:
+            raise NoAutopilot(f"no autopilot HEARTBEAT on {url} within {timeout_s:.0f} s")
+        log.warning("waiting for the autopilot's heartbeat on %s (%.0f s)", url, waited)
     profile: AutopilotProfile = link.profile  # type: ignore[attr-defined]
     names = [p.name for p in profile.limit_params] + [r.name for r in profile.required_params]
     raw = d.read(names)

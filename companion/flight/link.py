@@ -39,8 +39,6 @@ log = logging.getLogger(__name__)
 DEFAULT_URL = "udpin:0.0.0.0:14540"
 #: The companion's own ids: the vehicle's system, the onboard-computer component.
 SYSTEM_ID, COMPONENT_ID = 1, mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
-#: type_mask: position, velocity and acceleration used (all three axes of each); yaw and yaw rate ignored.
-MASK_POS_VEL_ACC = 0x0C00
 #: Re-request streams and home this often while they are missing or stale.
 STREAM_RETRY_S = 2.0
 
@@ -316,6 +314,7 @@ class VehicleLink:
         self, position_m: np.ndarray, velocity_m_s: np.ndarray, acceleration_m_s2: np.ndarray, time_boot_ms: int = 0
     ) -> None:
         """Position, velocity and acceleration feed-forward, mission ENU → the autopilot's NED."""
+        profile = self._profile()
         p = frames.enu_to_ned(np.asarray(position_m) - self.offset_m)
         v = frames.enu_to_ned(velocity_m_s)
         a = frames.enu_to_ned(acceleration_m_s2)
@@ -323,8 +322,8 @@ class VehicleLink:
             time_boot_ms & 0xFFFFFFFF,
             self.target_system,
             mavlink.MAV_COMP_ID_AUTOPILOT1,
-            mavlink.MAV_FRAME_LOCAL_NED,
-            MASK_POS_VEL_ACC,
+            profile.setpoint_frame,
+            profile.setpoint_mask,
             *p,
             *v,
             *a,
