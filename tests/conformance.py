@@ -164,8 +164,9 @@ def probe(url: str, home_amsl_m: float) -> dict:
 
 #: Where the answers may differ and why (checked, not assumed: :func:`compare` reports the rest).
 #: failsafe_after_s: the built-in simulator announces a mode change with an immediate HEARTBEAT, PX4 at its next
-#: 1 Hz HEARTBEAT, so the client sees PX4's failsafe up to a second later than it happens.
-TOLERANCES = {"failsafe_after_s": 1.05, "altitude_change_in_hold_m": 1.0}
+#: 1 Hz HEARTBEAT, so the client sees PX4's failsafe up to a second (plus a message's way) after it happens:
+#: the simulator's must lie in [PX4's − 1.1 s, PX4's + 0.25 s].
+TOLERANCES = {"failsafe_after_s": 1.1, "altitude_change_in_hold_m": 1.0}
 
 
 def compare(a: dict, b: dict) -> list[tuple[str, object, object]]:
@@ -180,7 +181,11 @@ def compare(a: dict, b: dict) -> list[tuple[str, object, object]]:
             continue
         x, y = a[key], b.get(key)
         tol = TOLERANCES.get(key)
-        if tol is not None and x is not None and y is not None:
+        if key == "failsafe_after_s" and x is not None and y is not None:
+            # b (PX4) is seen at its next 1 Hz HEARTBEAT: its failsafe happened in [y - 1 s, y]; a must fall there
+            if not (y - tol <= x <= y + 0.25):
+                out.append((key, x, y))
+        elif tol is not None and x is not None and y is not None:
             if abs(x - y) > tol:
                 out.append((key, x, y))
         elif x != y:

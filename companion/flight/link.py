@@ -137,7 +137,7 @@ class VehicleLink:
             self.conn = None
 
     # -------------------------------------------------------------- receiving
-    def poll(self, now_s: float, limit: int = 1000) -> None:
+    def poll(self, now_s: float, limit: int = 5000) -> None:
         """Read every waiting message (non-blocking); bad ones are counted and dropped."""
         for _ in range(limit):
             try:

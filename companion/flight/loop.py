@@ -236,6 +236,7 @@ class FlightLoop:
         self._last_setpoint: tuple[np.ndarray, np.ndarray, float] | None = None
         self._pending_anchor: Plan | None = None  # a late plan to warm-start the next request from
         self._last_tick: float | None = None
+        self._resumed_s = -math.inf  # when the loop last came back from a stall
         self._last_gap_s = -math.inf  # when the stream or the link last had a gap
         self._generation = 0  # bumped by each recovery; results of older requests are dropped
         self._request_generation: dict[int, int] = {}
@@ -491,7 +492,8 @@ class FlightLoop:
                     "event", text=f"waiting for the autopilot's {what} on {self.link.url} ({since:.0f} s)", level="WARN"
                 )
             return
-        if not self.link.connected(now, self.cfg.link_timeout_s) and self.phase is not Phase.DONE:
+        resumed = now - self._resumed_s <= self.cfg.link_timeout_s  # after a stall: the backlog is still coming in
+        if not self.link.connected(now, self.cfg.link_timeout_s) and self.phase is not Phase.DONE and not resumed:
             log.error("no heartbeat from the autopilot for %.1f s", self.cfg.link_timeout_s)
             self._finish(ExitReason.LINK_LOST, now)
             return
@@ -543,7 +545,8 @@ class FlightLoop:
                 self.sink("event", text=f"mission complete in {self.mission_time(now):.1f} s")
                 self._end_reason = ExitReason.COMPLETED
                 self._set_phase(Phase.HOLD, now)
-            elif since > self.cfg.time_limit_s:
+            elif now - (self.stats.mission_start_s or self._phase_since or now) > self.cfg.time_limit_s:
+                # (from the mission's start: a recovery re-enters this phase but does not reset the limit)
                 self._end_reason = ExitReason.TIMEOUT
                 self._set_phase(Phase.HOLD, now)
         elif self.phase is Phase.HOLD:
@@ -617,6 +620,8 @@ class FlightLoop:
         if stalled or not self.link.connected(now, 1.5):  # heartbeats come at 1 Hz
             self._last_gap_s = now
         self._last_tick = now
+        if stalled:
+            self._resumed_s = now
         self.link.poll(now)
         if self.drain(self.ingest, now):
             self._last_report_s = now
