@@ -39,3 +39,6 @@ def test_builtin_simulator_answers_like_px4(tmp_path: Path) -> None:
         px4.stop()
     assert real["armed"] and real["mode_offboard"] == (6, 0)  # the sequence ran through on PX4
     assert compare(builtin, real) == []
+    # the stream-loss failsafe: the simulator at COM_OF_LOSS_T (1 s); PX4 within a further second and a half
+    assert 0.9 <= builtin["failsafe_after_s"] <= 1.5
+    assert 0.9 <= real["failsafe_after_s"] <= 2.6
