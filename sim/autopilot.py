@@ -363,6 +363,7 @@ class Autopilot:
         if np.hypot(*(here[:2] - home[:2])) < self.params["NAV_ACC_RAD"]:
             self._say(Severity.INFO, "RTL: landing at home")
             self.land()
+            self.hold_m = np.array([home[0], home[1], here[2]])  # descend onto home, not where RTL got within range
 
     def _check_fence(self) -> None:
         """GF_ACTION on a breach of the uploaded geofence (once per breach)."""

@@ -17,22 +17,13 @@ from mavsdk import System
 from mavsdk.mission import MissionItem, MissionPlan
 from mavsdk.offboard import PositionNedYaw, VelocityBodyYawspeed
 from mavsdk.telemetry import FlightMode
+from mavsdk_util import first  # beside this script; needs only asyncio
 
 M_PER_DEG = 111_319.49
 
 
 def offset(lat0, lon0, north_m, east_m):
     return lat0 + north_m / M_PER_DEG, lon0 + east_m / (M_PER_DEG * math.cos(math.radians(lat0)))
-
-
-async def first(gen, cond, timeout_s=60.0):
-    async def run():
-        async for item in gen:
-            if cond(item):
-                return item
-        return None
-
-    return await asyncio.wait_for(run(), timeout_s)
 
 
 async def main(port, lat0, lon0, alt0):

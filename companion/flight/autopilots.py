@@ -76,16 +76,6 @@ class RequiredParam:
     why: str
 
 
-def required_si(limit: Limit, max_speed_m_s: float, max_accel_m_s2: float) -> float:
-    """The SI value a limit parameter needs for a plan at the mission's limits (tilt in degrees)."""
-    if limit is Limit.TILT:
-        # Hover thrust plus the plan's horizontal acceleration, with 25 % for drag and feedback.
-        return math.degrees(math.atan(1.25 * max_accel_m_s2 / G_M_S2))
-    if limit is Limit.HORIZONTAL_ACCEL:
-        return max_accel_m_s2
-    return max_speed_m_s
-
-
 @runtime_checkable
 class AutopilotProfile(Protocol):
     """The plug-in boundary between the loop and an autopilot."""
