@@ -8,20 +8,23 @@ import math
 import threading
 import time
 import uuid
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from companion.flight import limits
+from companion.flight import journal, limits
 from companion.flight.autopilots import AutopilotKind
 from companion.flight.ingest import Inbox, Ingest
 from companion.flight.link import VehicleLink
-from companion.flight.loop import ExitReason, FlightLoop, LoopConfig
+from companion.flight.loop import ExitReason, FlightLoop, LoopConfig, Resume
 from companion.flight.recording import Recorder
 from companion.model import bus
+from companion.model.faults import FaultSpec
 from companion.model.mission import Mission
 from companion.planning.corridor import boundary_at_altitude
+from companion.planning.faulty import PLANNER_FAULTS, FaultyPlanner
 from companion.planning.planners import make_planner
 
 log = logging.getLogger(__name__)
@@ -32,8 +35,17 @@ UAV_ID = "uav1"
 class Sink:
     """Turns loop notifications into Rerun rows and Zenoh status/plan messages."""
 
-    def __init__(self, mission: Mission, recorder: Recorder, ingest: Ingest, publish: Any, epoch_s: float) -> None:
+    def __init__(
+        self,
+        mission: Mission,
+        recorder: Recorder,
+        ingest: Ingest,
+        publish: Any,
+        epoch_s: float,
+        writer: journal.Journal | None = None,
+    ) -> None:
         self.mission, self.rec, self.ingest, self.publish = mission, recorder, ingest, publish
+        self.journal = writer
         self.epoch_s = epoch_s
         self._next_series = 0.0
         self._energy = 0.0
@@ -119,6 +131,8 @@ class Sink:
         self.publish(bus.uav_key(self.mission.name, UAV_ID, "plan"), plan.to_json(self.mission))
 
     def _status(self, loop: FlightLoop, now: float) -> None:
+        if self.journal is not None:
+            self.journal.progress(now, loop.stats.mission_start_s, dict(self.ingest.bits_received), loop.phase.value)
         t = loop.link.telemetry
         status = {
             "stamp_s": now,
@@ -148,23 +162,45 @@ def run(
     time_limit_s: float = 600.0,
     link_wait_s: float = 30.0,
     autopilot: AutopilotKind | None = None,
+    resume: bool = False,
+    faults: tuple[FaultSpec, ...] = (),
 ) -> tuple[ExitReason, dict]:
     """Fly the mission; returns the exit reason and the loop's summary (also written to out_dir).
 
     Before flying, waits up to ``link_wait_s`` for the autopilot (recognised from
     its HEARTBEAT unless ``autopilot`` says) and applies the mission's limit policy
     (:mod:`companion.flight.limits`; raises :class:`LimitsRefused`); after the
-    loop, restores any parameter it changed.
+    loop, restores any parameter it changed. Progress goes to ``out_dir``'s
+    journal; with ``resume`` a restarted companion reads it first (raises
+    :class:`JournalError`), attaches to a vehicle still in the air and carries on.
+    ``faults``: planner faults to inject (``planner-error``, ``planner-stall``).
     """
     import zenoh
 
     out_dir.mkdir(parents=True, exist_ok=True)
+    journal_path = out_dir / journal.FILE_NAME
+    resumed: journal.JournalState | None = None
+    if resume:
+        resumed = journal.read(journal_path)
+        if resumed.ended is not None:
+            raise journal.JournalError(
+                f"{journal_path}: the mission already ended ({resumed.ended}); nothing to resume"
+            )
+        if resumed.mission not in (None, mission.name):
+            raise journal.JournalError(
+                f"{journal_path}: a journal of mission {resumed.mission!r}, not {mission.name!r}"
+            )
+    elif journal_path.exists():
+        journal_path.unlink()  # a new flight into this directory: a new journal
     epoch = epoch_s if epoch_s is not None else time.time()
-    recorder = Recorder(out_dir / "companion.rrd", recording_id or str(uuid.uuid4()))
+    rrd = out_dir / ("companion.resumed.rrd" if resume else "companion.rrd")
+    recorder = Recorder(rrd, recording_id or str(uuid.uuid4()))
+    writer = journal.Journal(journal_path)
     link = VehicleLink(mavlink_url, mission, autopilot=autopilot)
     session = None
     inbox = Inbox(mission.name)
     recorder.open()
+    writer.open()
     try:
         recorder.mission(mission)
         link.open()
@@ -188,23 +224,43 @@ def run(
             summary["completed"] = False
             (out_dir / "companion.json").write_text(json.dumps(summary, indent=1) + "\n")
             return ExitReason.LINK_LOST, summary
+        if resumed is not None:  # the values before the first companion changed them, not the ones found now
+            prepared = replace(prepared, restore={**prepared.restore, **resumed.restore})
+            prepared.notes.append(
+                f"resumed from {journal_path}: {resumed.records} records ({resumed.skipped} unreadable), "
+                f"mission started at {resumed.mission_start_wall_s}, bits so far {resumed.bits_received}"
+            )
+        writer.prepared(mission.name, prepared.restore)
         for note in prepared.notes:
             recorder.event(note)
         mission = prepared.mission
         ingest = Ingest(mission)
-        sink = Sink(mission, recorder, ingest, publish, epoch)
+        if resumed is not None:
+            for node, bits in resumed.bits_received.items():
+                if node in ingest.bits_received:
+                    ingest.bits_received[node] = max(ingest.bits_received[node], bits)
+        sink = Sink(mission, recorder, ingest, publish, epoch, writer)
         link.on_position = sink.on_position
+        holder: list[FlightLoop] = []
+        planner = make_planner(planner_name, mission)
+        faulty = None
+        if any(f.kind in PLANNER_FAULTS for f in faults):
+            faulty = FaultyPlanner(planner, faults, lambda: holder[0].stats.mission_start_s if holder else None)
+        start_s = resumed.mission_start_wall_s if resumed is not None else None
         loop = FlightLoop(
             mission,
-            make_planner(planner_name, mission),
+            faulty or planner,
             link,
             ingest,
             inbox.drain,
             sink,
             LoopConfig(time_limit_s=time_limit_s, link_wait_s=link_wait_s),
             truth_epoch_s=epoch,
+            resume=Resume(start_s) if resumed is not None else None,
         )
+        holder.append(loop)
         reason = loop.run(stop)
+        writer.end(reason.value)
         unrestored = limits.restore(link, prepared, time.time, time.sleep) if link.connected(time.time()) else []
         assert link.profile is not None
         summary = {
@@ -220,10 +276,15 @@ def run(
                 "not_restored": unrestored,
             },
             **loop.summary(),
+            "resumed": resumed is not None,
+            "journal": {"file": str(journal_path), "records_written": writer.written}
+            | ({"resumed_records": resumed.records, "resumed_skipped": resumed.skipped} if resumed else {}),
+            "injected_faults": faulty.injected if faulty is not None else [],
         }
         (out_dir / "companion.json").write_text(json.dumps(summary, indent=1) + "\n")
         return reason, summary
     finally:
+        writer.close()
         inbox.close()
         if session is not None:
             session.close()

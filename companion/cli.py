@@ -100,6 +100,20 @@ def _stop_on_signals() -> threading.Event:
     return stop
 
 
+def _burst_on_sigusr1(runner: object, duration_s: float | None) -> None:
+    """Fault injection (``corridor sitl --fault report-noise@…``): SIGUSR1 starts a burst of gross report errors."""
+    if duration_s is None:
+        return
+    from companion.model.faults import NOISE_M
+
+    def handler(signum: int, _frame: object) -> None:
+        feed = getattr(runner, "feed", None)
+        if feed is not None:
+            feed.request_burst(duration_s, NOISE_M)
+
+    signal.signal(signal.SIGUSR1, handler)
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     from sim.app import Simulator  # the simulator is imported only by this subcommand
 
@@ -113,6 +127,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         recording_id=args.recording_id,
         epoch_s=args.epoch_s,
     )
+    _burst_on_sigusr1(sim, args.report_noise_s)
     sim.run(_stop_on_signals())
     return EXIT_OK
 
@@ -130,6 +145,7 @@ def cmd_world(args: argparse.Namespace) -> int:
         recording_id=args.recording_id,
         epoch_s=args.epoch_s,
     )
+    _burst_on_sigusr1(world, args.report_noise_s)
     world.run(_stop_on_signals())
     return EXIT_OK
 
@@ -138,6 +154,7 @@ def cmd_companion(args: argparse.Namespace) -> int:
     from companion import app
     from companion.flight.autopilots import AutopilotKind
     from companion.flight.loop import ExitReason
+    from companion.model.faults import FaultSpec
 
     mission = _mission(args.mission, args.node_power_mw)
     print(f"corridor companion: {mission.name}, autopilot on {args.mavlink}, writing {args.out}", flush=True)
@@ -153,6 +170,8 @@ def cmd_companion(args: argparse.Namespace) -> int:
         args.time_limit_s,
         args.link_wait_s,
         None if args.autopilot == "auto" else AutopilotKind(args.autopilot),
+        resume=args.resume,
+        faults=tuple(FaultSpec.parse(f) for f in args.inject_fault),
     )
     print(
         f"corridor companion: exit: {reason.value}"
@@ -164,6 +183,7 @@ def cmd_companion(args: argparse.Namespace) -> int:
 
 def cmd_sitl(args: argparse.Namespace) -> int:
     from companion import sitl
+    from companion.model.faults import FaultSpec
 
     _mission(args.mission, args.node_power_mw)  # validate before starting anything
     return sitl.run(
@@ -174,6 +194,7 @@ def cmd_sitl(args: argparse.Namespace) -> int:
         args.time_limit_s,
         autopilot=args.autopilot,
         instance=args.instance,
+        faults=tuple(FaultSpec.parse(f) for f in args.fault),
     )
 
 
@@ -233,6 +254,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--rerun-out", default=None, help="record ground truth to this .rrd")
     s.add_argument("--recording-id", default=None, help="Rerun recording id shared with the companion")
     s.add_argument("--epoch-s", type=float, default=None, help="UNIX time of the 'sim' timeline's zero")
+    s.add_argument(
+        "--report-noise-s",
+        type=float,
+        default=None,
+        help="fault injection: on SIGUSR1, every report is 40 m off for this many seconds",
+    )
     s.set_defaults(func=cmd_sim)
 
     c = sub.add_parser("companion", help="the flight process: ingest, replanning loop, setpoints, recording")
@@ -252,6 +279,18 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("auto", "px4", "ardupilot"),
         help="the autopilot's profile (default: recognised from its HEARTBEAT)",
     )
+    c.add_argument(
+        "--resume",
+        action="store_true",
+        help="a restarted companion: carry on from OUT/journal.jsonl, attaching to a vehicle in the air",
+    )
+    c.add_argument(
+        "--inject-fault",
+        action="append",
+        default=[],
+        metavar="SPEC",
+        help="fault injection: wrap the planner (planner-error@T, planner-stall@T:D), repeatable",
+    )
     c.set_defaults(func=cmd_companion)
 
     w = sub.add_parser(
@@ -269,6 +308,12 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--rerun-out", default=None, help="record the world to this .rrd")
     w.add_argument("--recording-id", default=None)
     w.add_argument("--epoch-s", type=float, default=None)
+    w.add_argument(
+        "--report-noise-s",
+        type=float,
+        default=None,
+        help="fault injection: on SIGUSR1, every report is 40 m off for this many seconds",
+    )
     w.set_defaults(func=cmd_world)
 
     t = sub.add_parser("sitl", help="simulator + companion as separate processes over real Zenoh and MAVLink")
@@ -284,6 +329,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="the built-in simulator, or the real PX4 SIH / ArduCopter SITL from ../shared/autopilots",
     )
     t.add_argument("--instance", type=int, default=0, help="PX4/ArduPilot SITL instance (distinct ports)")
+    t.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="KIND@START[:DURATION]",
+        help="inject a fault at a mission time, repeatable: mavlink-outage@20s:5s, zenoh-outage@15s:10s, "
+        "planner-error@10s, planner-stall@12s:2s, companion-kill@25s, report-noise@18s:5s",
+    )
     t.set_defaults(func=cmd_sitl)
 
     e = sub.add_parser("eval", help="planners × node powers × seeds in-process on a virtual clock")
@@ -309,13 +362,15 @@ def main(argv: list[str] | None = None) -> int:
     level = [logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)]
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     from companion.autopilot_sitl import SitlUnavailable
+    from companion.flight.journal import JournalError
     from companion.flight.limits import LimitsRefused
+    from companion.model.faults import FaultSpecError
     from companion.model.mission import MissionError
     from companion.planning.planners import PlannerError
 
     try:
         return int(args.func(args))
-    except (MissionError, PlannerError) as exc:
+    except (MissionError, PlannerError, FaultSpecError, JournalError) as exc:
         print(f"corridor: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except LimitsRefused as exc:

@@ -22,9 +22,11 @@ from pathlib import Path
 from typing import Any
 
 from companion import autopilot_sitl
+from companion.fault_injection import FaultSchedule, Relay, TcpRelay, UdpRelay, relay_for
 from companion.flight.autopilots import AutopilotKind
 from companion.flight.metrics import summarize
 from companion.model import bus
+from companion.model.faults import FaultKind, FaultSpec
 from companion.model.mission import Mission
 
 log = logging.getLogger(__name__)
@@ -37,13 +39,14 @@ def free_port(kind: int = socket.SOCK_DGRAM) -> int:
         return int(s.getsockname()[1])
 
 
-def _zenoh_files(out: Path, port: int) -> tuple[Path, Path]:
-    endpoint = f"tcp/127.0.0.1:{port}"
+def _zenoh_files(out: Path, port: int, peer_port: int | None = None) -> tuple[Path, Path]:
+    """The hub's config (listening on ``port``) and the peers' (connecting to ``peer_port``, default ``port``)."""
     common = {"mode": "peer", "scouting": {"multicast": {"enabled": False}}}
     hub = out / "zenoh-hub.json5"
     peer = out / "zenoh-peer.json5"
-    hub.write_text(json.dumps({**common, "listen": {"endpoints": [endpoint]}}, indent=1))
-    peer.write_text(json.dumps({**common, "listen": {"endpoints": []}, "connect": {"endpoints": [endpoint]}}, indent=1))
+    hub.write_text(json.dumps({**common, "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]}}, indent=1))
+    connect = {"endpoints": [f"tcp/127.0.0.1:{peer_port or port}"], "timeout_ms": -1, "retry": bus.RECONNECT}
+    peer.write_text(json.dumps({**common, "listen": {"endpoints": []}, "connect": connect}, indent=1))
     return hub, peer
 
 
@@ -55,6 +58,7 @@ class _Progress:
         self.last: dict | None = None
         self._lock = threading.Lock()
         self._session: Any = None
+        self._start: float | None = None
 
     def start(self) -> None:
         import zenoh
@@ -69,6 +73,14 @@ class _Progress:
             return
         with self._lock:
             self.last = status
+
+    def mission_start_wall_s(self) -> float | None:
+        """When the mission started (wall clock), once the companion's status says it has."""
+        with self._lock:
+            s = self.last
+        if self._start is None and s is not None and s.get("mission_time_s", 0.0) > 0.0:
+            self._start = float(s["stamp_s"]) - float(s["mission_time_s"])
+        return self._start
 
     def line(self) -> str | None:
         with self._lock:
@@ -87,6 +99,17 @@ class _Progress:
             self._session.close()
 
 
+#: The companion's summary fields that say how it met each kind of fault.
+RESPONSE_KEYS = {
+    FaultKind.MAVLINK_OUTAGE: ("link_losses", "link_outages_s", "recoveries", "setpoint_max_gap_ms"),
+    FaultKind.ZENOH_OUTAGE: ("report_max_gap_s", "accepted_reports", "rejected_by_kind", "replans"),
+    FaultKind.PLANNER_ERROR: ("planner_errors", "replans_rejected", "injected_faults"),
+    FaultKind.PLANNER_STALL: ("replans_late", "replans_reanchored", "stale_plans", "injected_faults"),
+    FaultKind.COMPANION_KILL: ("resumed", "attached_in_air", "journal", "recoveries"),
+    FaultKind.REPORT_NOISE: ("rejected_by_kind", "recoveries"),
+}
+
+
 def run(
     mission_path: str,
     out: Path,
@@ -96,6 +119,7 @@ def run(
     autopilot: str = "builtin",
     instance: int = 0,
     autopilot_params: dict | None = None,
+    faults: tuple[FaultSpec, ...] = (),
 ) -> int:
     """Fly one mission through separate processes; ``autopilot`` is builtin, px4 or ardupilot.
 
@@ -103,13 +127,24 @@ def run(
     px4 / ardupilot: the real SITL autopilot (:mod:`companion.autopilot_sitl`, instance
     ``instance``, ``autopilot_params`` set at its boot), ``corridor world`` on its
     telemetry and ``corridor companion`` on its companion link.
+    ``faults`` are injected at their mission times (:mod:`companion.fault_injection`):
+    link outages by relays between the processes, a kill by SIGKILL and a restart
+    with ``--resume``, report noise by the simulated sensor, planner faults by the
+    companion's planner wrapper. summary.json's ``faults`` says what was done and
+    how the companion met each one.
     """
     mission = Mission.from_file(mission_path)
     if node_power_mw is not None:
         mission = mission.with_node_power(node_power_mw)
     out.mkdir(parents=True, exist_ok=True)
+    kinds = {f.kind for f in faults}
     mav_port, zenoh_port = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
-    hub_cfg, peer_cfg = _zenoh_files(out, zenoh_port)
+    relays: dict[FaultKind, Relay] = {}
+    zenoh_peer_port = None
+    if FaultKind.ZENOH_OUTAGE in kinds:
+        zenoh_peer_port = free_port(socket.SOCK_STREAM)
+        relays[FaultKind.ZENOH_OUTAGE] = TcpRelay(zenoh_peer_port, zenoh_port, "zenoh relay", cut_connections=True)
+    hub_cfg, peer_cfg = _zenoh_files(out, zenoh_port, zenoh_peer_port)
     recording_id, epoch = str(uuid.uuid4()), time.time()
     common = ["--recording-id", recording_id, "--epoch-s", repr(epoch)]
     if node_power_mw is not None:
@@ -117,19 +152,23 @@ def run(
     py = [sys.executable, "-m", "companion.cli"]
     external = None
     if autopilot == "builtin":
-        sim_cmd = [
-            *py,
-            "sim",
-            mission_path,
-            "--mavlink",
-            f"udpout:127.0.0.1:{mav_port}",
-        ]
+        sim_port = mav_port
+        if FaultKind.MAVLINK_OUTAGE in kinds:
+            sim_port = free_port(socket.SOCK_DGRAM)
+            relays[FaultKind.MAVLINK_OUTAGE] = UdpRelay(sim_port, mav_port)
+        sim_cmd = [*py, "sim", mission_path, "--mavlink", f"udpout:127.0.0.1:{sim_port}"]
         comp_url, link_wait = f"udpin:127.0.0.1:{mav_port}", 30.0
     else:
         kind = AutopilotKind(autopilot)
         external = autopilot_sitl.start(kind, mission, out / "autopilot", instance, autopilot_params)
         sim_cmd = [*py, "world", mission_path, "--vehicle", external.world_url]
         comp_url, link_wait = external.companion_url, 150.0  # ArduPilot's EKF takes ~40 s to use GPS
+        if FaultKind.MAVLINK_OUTAGE in kinds:
+            relay, comp_url = relay_for(comp_url, mav_port, free_port(socket.SOCK_STREAM))
+            relays[FaultKind.MAVLINK_OUTAGE] = relay
+    noise = [f for f in faults if f.kind is FaultKind.REPORT_NOISE]
+    if noise:
+        sim_cmd += ["--report-noise-s", repr(noise[0].duration_s)]
     sim_cmd += [
         "--zenoh",
         str(peer_cfg),
@@ -157,41 +196,72 @@ def run(
         repr(link_wait),
         *common,
     ]
+    for f in faults:
+        if f.kind in (FaultKind.PLANNER_ERROR, FaultKind.PLANNER_STALL):
+            comp_cmd += ["--inject-fault", f.text]
     if external is not None:
         comp_cmd += ["--autopilot", autopilot]
     sim_log, comp_log = (out / "sim.log").open("w"), (out / "companion.log").open("w")
     print(
         f"corridor sitl: {mission.name}, planner {planner}, autopilot {autopilot}, MAVLink {comp_url}, "
         f"Zenoh tcp {zenoh_port}, "
-        f"output in {out}",
+        + (f"faults {', '.join(f.text for f in faults)}, " if faults else "")
+        + f"output in {out}",
         flush=True,
     )
-    comp = subprocess.Popen(comp_cmd, stdout=comp_log, stderr=subprocess.STDOUT)
-    sim = subprocess.Popen(sim_cmd, stdout=sim_log, stderr=subprocess.STDOUT)
+    for relay in relays.values():
+        relay.start()
+    procs: dict[str, subprocess.Popen] = {}
+    procs["comp"] = subprocess.Popen(comp_cmd, stdout=comp_log, stderr=subprocess.STDOUT)
+    procs["sim"] = sim = subprocess.Popen(sim_cmd, stdout=sim_log, stderr=subprocess.STDOUT)
     progress = _Progress(mission, zenoh_port)
     stop = threading.Event()
+    killed: dict[str, float] = {}
+
+    def kill(spec: FaultSpec) -> str:
+        procs["comp"].kill()  # SIGKILL: no handler, no cleanup, as a crash or a power loss
+        procs["comp"].wait(10)
+        killed["at"] = time.monotonic()
+        return f"companion pid {procs['comp'].pid} killed (SIGKILL)"
+
+    def restart(spec: FaultSpec) -> str:
+        comp_log.write("\n=== corridor sitl: companion restarted with --resume ===\n")
+        comp_log.flush()
+        procs["comp"] = subprocess.Popen([*comp_cmd, "--resume"], stdout=comp_log, stderr=subprocess.STDOUT)
+        killed.clear()
+        return f"restarted as pid {procs['comp'].pid} after {spec.duration_s:g} s"
+
+    actions: dict[FaultKind, tuple[Any, Any]] = {
+        kind: (lambda spec, r=relay: r.down(), lambda spec, r=relay: r.up()) for kind, relay in relays.items()
+    }
+    actions[FaultKind.COMPANION_KILL] = (kill, restart)
+    actions[FaultKind.REPORT_NOISE] = (lambda spec: sim.send_signal(signal.SIGUSR1), lambda spec: None)
+    schedule = FaultSchedule(faults, actions)
 
     def forward(signum: int, _frame: object) -> None:
         stop.set()
-        if comp.poll() is None:
-            comp.send_signal(signal.SIGINT)
+        if procs["comp"].poll() is None:
+            procs["comp"].send_signal(signal.SIGINT)
 
     old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         progress.start()
         deadline = time.monotonic() + time_limit_s + 180.0 + (link_wait if external else 0.0)
         next_print = time.monotonic() + 2.0
-        while comp.poll() is None and time.monotonic() < deadline:
+        while (procs["comp"].poll() is None or killed) and time.monotonic() < deadline and not stop.is_set():
             if sim.poll() is not None:
                 print("corridor sitl: the simulator/world exited early; see sim.log", flush=True)
-                comp.send_signal(signal.SIGINT)
                 break
+            start_wall = progress.mission_start_wall_s()
+            if start_wall is not None:
+                schedule.tick(time.time() - start_wall)
             if time.monotonic() >= next_print:
                 next_print += 2.0
                 line = progress.line()
                 if line:
                     print(line, flush=True)
-            time.sleep(0.1)
+            time.sleep(0.05)
+        comp = procs["comp"]
         if comp.poll() is None:
             comp.send_signal(signal.SIGINT)
         try:
@@ -202,6 +272,8 @@ def run(
             comp.wait(5)
     finally:
         progress.stop()
+        for relay in relays.values():
+            relay.stop()
         if sim.poll() is None:
             sim.send_signal(signal.SIGINT)
         try:
@@ -220,6 +292,11 @@ def run(
     summary = summarize(mission, truth, companion)
     summary["autopilot"] = companion.get("autopilot", autopilot)
     summary["autopilot_limits"] = companion.get("autopilot_limits")
+    world_path = out / "world.json"
+    if world_path.exists():
+        summary["world"] = json.loads(world_path.read_text())
+    if faults:
+        summary["faults"] = _fault_report(schedule, relays, companion, summary)
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     mt = summary.get("mission_time_s")
     print(
@@ -233,3 +310,22 @@ def run(
         flush=True,
     )
     return 0 if summary["completed"] else 1
+
+
+def _fault_report(schedule: FaultSchedule, relays: dict[FaultKind, Relay], companion: dict, summary: dict) -> list:
+    """Per fault: when it was applied, what the relays dropped, how the companion met it, what was lost."""
+    lost = {k: max(summary["bits_required"][k] - v, 0.0) for k, v in summary["bits_collected"].items()}
+    rows = []
+    for inj in schedule.injections:
+        row = inj.to_json()
+        relay = relays.get(inj.spec.kind)
+        if relay is not None:
+            c = relay.counters
+            row["relay"] = {"forwarded": c.forwarded, "dropped": c.dropped, "connections_cut": c.cut}
+        row["response"] = {k: companion.get(k) for k in RESPONSE_KEYS[inj.spec.kind]}
+        if inj.spec.kind is FaultKind.REPORT_NOISE:
+            row["response"]["reports_corrupted"] = summary.get("world", {}).get("reports_corrupted")
+        row["completed"] = bool(summary["completed"])
+        row["bits_lost"] = lost
+        rows.append(row)
+    return rows

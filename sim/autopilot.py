@@ -89,6 +89,8 @@ class LandedState(enum.IntEnum):
 
 
 FORCE_DISARM_MAGIC = 21196.0
+#: COM_OBL_RC_ACT values the simulator acts on (PX4's numbering); any other holds.
+OBL_RETURN, OBL_LAND, OBL_HOLD = 3, 4, 5
 #: Parameter defaults (PX4 names where PX4 has one).
 DEFAULT_PARAMS = {
     "MIS_TAKEOFF_ALT": 10.0,
@@ -104,7 +106,7 @@ DEFAULT_PARAMS = {
     "MPC_Z_VEL_MAX_UP": 27.5,
     "MPC_Z_VEL_MAX_DN": 27.5,
     "MPC_TILTMAX_AIR": 60.0,
-    "COM_OBL_RC_ACT": 5.0,  # Hold on a lost offboard stream (the simulator always holds)
+    "COM_OBL_RC_ACT": 5.0,  # on a lost offboard stream: 3 return, 4 land, 5 hold (others: hold)
     "BAT_CRIT_THR": 0.07,
     "MPC_XY_CRUISE": 10.0,  # speed of the automatic modes (mission, go-to, return)
     "NAV_ACC_RAD": 2.0,  # a waypoint is reached within this horizontal distance
@@ -411,8 +413,16 @@ class Autopilot:
             self.state = step(self.state, idle(), self.vehicle, dt_s)
             return
         if self.mode is Mode.OFFBOARD and not self.offboard_fresh(now_s):
-            self._set_mode(Mode.HOLD)
-            self._say(Severity.CRITICAL, "Failsafe: offboard lost, holding")
+            action = int(self.params["COM_OBL_RC_ACT"])
+            if action == OBL_RETURN:
+                self.return_to_launch()
+                self._say(Severity.CRITICAL, "Failsafe: offboard lost, returning")
+            elif action == OBL_LAND:
+                self.land()
+                self._say(Severity.CRITICAL, "Failsafe: offboard lost, landing")
+            else:
+                self._set_mode(Mode.HOLD)
+                self._say(Severity.CRITICAL, "Failsafe: offboard lost, holding")
         self._check_fence()
         lim = self._limits()
         if self.mode in (Mode.MISSION, Mode.RTL) or (self.mode is Mode.HOLD and self.in_air):

@@ -11,6 +11,7 @@ the optional recorder and :meth:`write_truth`.
 from __future__ import annotations
 
 import json
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -22,6 +23,8 @@ import numpy as np
 from companion.model import bus
 from companion.model.mission import Mission
 from sim.world import build
+
+log = logging.getLogger(__name__)
 
 TRUTH_PERIOD_S = 0.02
 LOG_PERIOD_S = 0.1
@@ -62,6 +65,14 @@ class WorldFeed:
         self._slot_s = mission.planner.slot_s
         self._report_s = 1.0 / mission.sensing.report_rate_hz
         self._next_slot, self._next_report, self._next_truth, self._next_log = self._slot_s, 0.0, 0.0, 0.0
+        self._pending_fault: tuple[float, float] | None = None  # set by request_burst, taken by advance
+        self.reports_published = 0
+
+    def request_burst(self, duration_s: float, error_m: float) -> None:
+        """A sensor fault (fault injection; safe from a signal handler or another thread): from the next
+        report on, every report is ``error_m`` off for ``duration_s``."""
+        log.warning("injected fault: reports %.0f m off for %.1f s", error_m, duration_s)
+        self._pending_fault = (duration_s, error_m)
 
     def advance(self, t_s: float, vehicle: VehicleSample) -> None:
         """Run everything due at or before world time ``t_s`` with the vehicle at ``vehicle``."""
@@ -70,9 +81,13 @@ class WorldFeed:
             self._next_slot += self._slot_s
             for sample in self.radio.slot(t_s, vehicle.position_m, self.wall()):
                 self.publish(bus.radio_key(fleet, sample.node_id), sample.to_json())
+        if self._pending_fault is not None:
+            self.sensing.burst(t_s, *self._pending_fault)
+            self._pending_fault = None
         if t_s + 1e-9 >= self._next_report:
             self._next_report += self._report_s
             for rep in self.sensing.reports(t_s, self.wall()):
+                self.reports_published += 1
                 key = bus.node_report_key if rep.kind == "node" else bus.jammer_report_key
                 self.publish(key(fleet, rep.id), rep.to_json())
         if self.keep_truth and t_s + 1e-9 >= self._next_truth:
@@ -110,10 +125,13 @@ class WorldFeed:
             rec.scalar(f"truth_bits_received/{node.id}", float(bits))
 
     def write_truth(self, path: Path) -> None:
+        """The truth rows (JSON lines) to ``path`` and the world's counters to ``world.json`` beside it."""
         path.parent.mkdir(parents=True, exist_ok=True)
         with path.open("w", encoding="utf-8") as fh:
             for row in self.truth:
                 fh.write(json.dumps(row) + "\n")
+        counters = {"reports_published": self.reports_published, "reports_corrupted": self.sensing.burst_reports}
+        path.with_name("world.json").write_text(json.dumps(counters, indent=1) + "\n")
 
 
 def zenoh_publish(session: Any) -> Callable[[str, dict], None]:

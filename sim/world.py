@@ -85,6 +85,14 @@ class Sensing:
 
     def __init__(self, mission: Mission, world: World, rng: np.random.Generator) -> None:
         self.mission, self.world, self.rng = mission, world, rng
+        # a sensor fault: until burst_until_s (world time) every report is burst_error_m off, in a random direction
+        self.burst_until_s, self.burst_error_m = -np.inf, 0.0
+        self._burst_rng = rng.spawn(1)[0]  # its own draws: a burst leaves the usual noise sequence as it was
+        self.burst_reports = 0
+
+    def burst(self, from_s: float, duration_s: float, error_m: float) -> None:
+        """Every report from world time ``from_s`` for ``duration_s`` is ``error_m`` off horizontally."""
+        self.burst_until_s, self.burst_error_m = from_s + duration_s, error_m
 
     def reports(self, t_s: float, stamp_s: float) -> list[Report]:
         s = self.mission.sensing
@@ -100,6 +108,10 @@ class Sensing:
                 continue
             noisy = truth.copy()
             noisy[:2] += self.rng.normal(0.0, s.position_noise_m, 2) if s.position_noise_m > 0 else 0.0
+            if t_s < self.burst_until_s:
+                heading = self._burst_rng.uniform(0.0, 2.0 * np.pi)
+                noisy[:2] += self.burst_error_m * np.array([np.cos(heading), np.sin(heading)])
+                self.burst_reports += 1
             out.append(Report(kind, ident, stamp_s, noisy, s.position_noise_m))
         return out
 

@@ -19,7 +19,7 @@ from companion.flight.autopilots import (
     profile_for_heartbeat,
 )
 from companion.flight.link import VehicleLink
-from companion.model.mission import LimitPolicy, Mission, MissionError
+from companion.model.mission import LimitPolicy, LinkLoss, Mission, MissionError
 
 MISSION = Mission.from_file(MISSIONS / "reference.toml")
 
@@ -37,7 +37,7 @@ def test_every_profile_keeps_the_protocol(kind: AutopilotKind) -> None:
         assert p.mode_name(custom)
     # each limit the planner has is bounded by exactly one parameter per quantity
     assert {lp.limit for lp in p.limit_params} == set(Limit)
-    assert all(r.why for r in p.required_params)
+    assert all(r.why for loss in LinkLoss for r in p.required_params(loss))
     assert p.on_setpoint_loss
 
 

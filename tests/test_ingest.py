@@ -73,6 +73,22 @@ def test_outliers_are_dropped_then_a_lost_track_restarts(ingest: Ingest) -> None
     np.testing.assert_allclose(ingest.tracks["node/n1"].position_m[:2], [900.0, 50.0], atol=1.0)
 
 
+def test_a_burst_of_gross_errors_does_not_drag_the_track(ingest: Ingest) -> None:
+    # 5 s of reports each 40 m off in a random direction (the report-noise fault), then the truth again
+    rng = np.random.default_rng(3)
+    for k in range(6):
+        assert ingest.report("node", report(stamp=NOW + 0.5 * k, pos=(450.0, 350.0, 0.0)), NOW + 0.5 * k)
+    t = NOW + 3.0
+    for k in range(25):
+        heading = rng.uniform(0.0, 2.0 * np.pi)
+        pos = (450.0 + 40.0 * np.cos(heading), 350.0 + 40.0 * np.sin(heading), 0.0)
+        ingest.report("node", report(stamp=t + 0.2 * k, pos=pos), t + 0.2 * k)
+    np.testing.assert_allclose(ingest.tracks["node/n1"].position_m[:2], [450.0, 350.0], atol=2.0)
+    assert ingest.counters.rejected.get("outlier", 0) >= 20
+    t += 5.2
+    assert ingest.report("node", report(stamp=t, pos=(450.5, 350.0, 0.0)), t)  # the truth is still accepted
+
+
 def test_tracks_and_models(ingest: Ingest) -> None:
     for k in range(20):
         t = NOW + 0.5 * k

@@ -23,6 +23,8 @@ from typing import Protocol, runtime_checkable
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from companion.model.mission import LinkLoss
+
 G_M_S2 = 9.80665
 
 
@@ -97,7 +99,6 @@ class AutopilotProfile(Protocol):
     setpoint_frame: int
     setpoint_mask: int
     limit_params: tuple[LimitParam, ...]
-    required_params: tuple[RequiredParam, ...]
     #: What the autopilot does when the setpoint stream stops (for logs and docs).
     on_setpoint_loss: str
 
@@ -113,6 +114,10 @@ class AutopilotProfile(Protocol):
     arm_in: FlightMode | None
     #: Land by entering the LAND mode (ArduPilot) rather than MAV_CMD_NAV_LAND (PX4).
     land_by_mode: bool
+
+    def required_params(self, link_loss: LinkLoss) -> tuple[RequiredParam, ...]:
+        """The parameters the companion's loss behaviour depends on, for the mission's ``link_loss`` action."""
+        ...
 
 
 #: type_mask: position, velocity and acceleration used (all three axes of each); yaw and yaw rate ignored.
@@ -160,16 +165,22 @@ class Px4Profile:
         LimitParam("MPC_ACC_HOR_MAX", Limit.HORIZONTAL_ACCEL),
         LimitParam("MPC_TILTMAX_AIR", Limit.TILT),
     )
-    required_params: tuple[RequiredParam, ...] = (
-        RequiredParam(
-            "COM_OBL_RC_ACT",
-            5.0,
-            "on a lost setpoint stream PX4 falls back to Position mode, which without RC it cannot hold; 5 = Hold",
-        ),
+    on_setpoint_loss: str = (
+        "leaves Offboard after COM_OF_LOSS_T (1 s) for COM_OBL_RC_ACT (5 Hold, 4 Land, 3 Return, from link_loss)"
     )
-    on_setpoint_loss: str = "leaves Offboard after COM_OF_LOSS_T (1 s) for COM_OBL_RC_ACT (Hold when set to 5)"
     arm_in: FlightMode | None = None
     land_by_mode: bool = False
+
+    def required_params(self, link_loss: LinkLoss) -> tuple[RequiredParam, ...]:
+        value = {LinkLoss.HOLD: 5.0, LinkLoss.LAND: 4.0, LinkLoss.RETURN: 3.0}[link_loss]
+        return (
+            RequiredParam(
+                "COM_OBL_RC_ACT",
+                value,
+                f"on a lost setpoint stream PX4 falls back to Position mode, which without RC it cannot hold; "
+                f"{value:g} = {link_loss.value} (autopilot.link_loss)",
+            ),
+        )
 
     def mode(self, custom_mode: int) -> FlightMode:
         main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
@@ -220,20 +231,31 @@ class ArduPilotProfile:
         LimitParam("WPNAV_ACCEL", Limit.HORIZONTAL_ACCEL, 0.01),
         LimitParam("ANGLE_MAX", Limit.TILT, 0.01),
     )
-    required_params: tuple[RequiredParam, ...] = (
-        RequiredParam(
-            "GUID_TIMEOUT",
-            1.0,
-            "on a lost setpoint stream Guided flies the last velocity and acceleration targets for GUID_TIMEOUT "
-            "(3 s by default, 75 m at 25 m/s) before holding; 1 s",
-        ),
-    )
     on_setpoint_loss: str = (
         "stays in Guided; after GUID_TIMEOUT (set to 1 s by the companion) it zeroes the velocity and "
         "acceleration targets and holds the last position target"
     )
     arm_in: FlightMode | None = FlightMode.EXTERNAL
     land_by_mode: bool = True
+
+    def required_params(self, link_loss: LinkLoss) -> tuple[RequiredParam, ...]:
+        guided = RequiredParam(
+            "GUID_TIMEOUT",
+            1.0,
+            "on a lost setpoint stream Guided flies the last velocity and acceleration targets for GUID_TIMEOUT "
+            "(3 s by default, 75 m at 25 m/s) before holding; 1 s",
+        )
+        # Land or return: ArduPilot's GCS failsafe, on the companion's own heartbeat (system id 1)
+        action = {LinkLoss.HOLD: 0.0, LinkLoss.LAND: 5.0, LinkLoss.RETURN: 1.0}[link_loss]
+        gcs = RequiredParam(
+            "FS_GCS_ENABLE",
+            action,
+            f"{action:g}: {'no GCS failsafe, Guided holds' if not action else link_loss.value} "
+            "when the companion's heartbeat stops (autopilot.link_loss)",
+        )
+        if link_loss is LinkLoss.HOLD:
+            return (guided, gcs)
+        return (guided, gcs, RequiredParam("SYSID_MYGCS", 1.0, "the GCS failsafe watches the companion's system id"))
 
     def mode(self, custom_mode: int) -> FlightMode:
         return _AP_MODES.get(custom_mode, FlightMode.OTHER)

@@ -33,6 +33,8 @@ MAX_ABS_M = 1e6
 OUTLIER_SIGMA = 10.0  # a report this many σ from its track's prediction is dropped ...
 OUTLIER_RESET = 10  # ... unless this many in a row, over OUTLIER_RESET_S, say the track is lost
 OUTLIER_RESET_S = 3.0
+SCATTER_SIGMA = 3.0  # the gate while outliers scatter (SCATTER_RESTARTS of them disagreed with one another)
+SCATTER_RESTARTS = 2
 RATE_FACTOR = 4.0  # reports of one entity faster than this × report_rate_hz are dropped
 
 
@@ -96,6 +98,16 @@ def _json(payload: bytes) -> dict:
     return obj
 
 
+@dataclass(frozen=True)
+class _Streak:
+    """Outliers of one entity in a row that agree with one another: how many, since when, their own track."""
+
+    count: int
+    since_s: float
+    candidate: Track
+    restarts: int = 0  # outliers that disagreed with the candidate before it (a scattering burst)
+
+
 @dataclass
 class Counters:
     accepted: int = 0
@@ -121,7 +133,7 @@ class Ingest:
         self.rate_bps = {n: 0.0 for n in self.node_ids}
         self.counters = Counters()
         self.surprises: list[str] = []  # entities whose report left their predicted uncertainty
-        self._outliers: dict[str, tuple[int, float]] = {}  # streak length and first stamp
+        self._outliers: dict[str, _Streak] = {}
         self._min_interval_s = 1.0 / (RATE_FACTOR * mission.sensing.report_rate_hz)
         self._log_interval_s = log_interval_s
         self._last_log: dict[str, float] = {}
@@ -170,17 +182,32 @@ class Ingest:
         track = self.tracks.get(key)
         if track is not None and track.updates >= 3:
             distance = innovation_distance(track, position, sigma, stamp, self.tracker)
-            if distance > OUTLIER_SIGMA:
-                # A streak of outliers restarts the track only when it has lasted OUTLIER_RESET_S
-                # with no consistent report in between: a flood cannot hijack a track that the
-                # real sensor keeps confirming, but a track that is really lost recovers.
-                count, since = self._outliers.get(key, (0, stamp))
-                count += 1
-                self._outliers[key] = (count, since)
-                if count < OUTLIER_RESET or stamp - since < OUTLIER_RESET_S:
+            streak = self._outliers.get(key)
+            # while the outliers scatter (gross sensor errors), the gate tightens: the track's uncertainty
+            # grows with every dropped report, and a wide gate would let one of them through
+            gate = SCATTER_SIGMA if streak is not None and streak.restarts >= SCATTER_RESTARTS else OUTLIER_SIGMA
+            if distance > gate:
+                # A streak of outliers restarts the track only when it has lasted OUTLIER_RESET_S with no
+                # report consistent with the track in between, and the outliers agree with one another (a
+                # candidate track of their own): a flood cannot hijack a track that the real sensor keeps
+                # confirming, a burst of gross errors scatters and is dropped, but a track that is really
+                # lost (the entity is elsewhere, reported consistently) recovers.
+                if streak is None or innovation_distance(streak.candidate, position, sigma, stamp, self.tracker) > (
+                    OUTLIER_SIGMA
+                ):
+                    start = Track.start(position, stamp, position_sigma_m=max(sigma, 0.5))
+                    restarts = streak.restarts + 1 if streak is not None else 0
+                    streak = _Streak(1, stamp, start, restarts)
+                else:
+                    candidate = update(streak.candidate, position, sigma, stamp, self.tracker)
+                    streak = _Streak(streak.count + 1, streak.since_s, candidate, streak.restarts)
+                self._outliers[key] = streak
+                if streak.count < OUTLIER_RESET or stamp - streak.since_s < OUTLIER_RESET_S:
                     self.reject(Rejection.OUTLIER, f"{key} {distance:.0f} σ from its track", now_s)
                     return False
-                log.warning("%s: reports far from the track for %.0f s; restarting it", key, stamp - since)
+                log.warning(
+                    "%s: consistent reports far from the track for %.0f s; restarting it", key, stamp - streak.since_s
+                )
                 track = None
             elif distance > 4.0:
                 self.surprises.append(key)

@@ -25,7 +25,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 from companion.flight.autopilots import G_M_S2, AutopilotProfile, Limit, LimitParam, RequiredParam
-from companion.model.mission import LimitPolicy, Mission, Uav
+from companion.model.mission import LimitPolicy, LinkLoss, Mission, Uav
 
 log = logging.getLogger(__name__)
 
@@ -83,8 +83,10 @@ def assess(profile: AutopilotProfile, raw: dict[str, float], uav: Uav) -> list[S
     return out
 
 
-def wrong_required(profile: AutopilotProfile, raw: dict[str, float]) -> list[RequiredParam]:
-    return [r for r in profile.required_params if raw.get(r.name) != r.value]
+def wrong_required(
+    profile: AutopilotProfile, raw: dict[str, float], link_loss: LinkLoss = LinkLoss.HOLD
+) -> list[RequiredParam]:
+    return [r for r in profile.required_params(link_loss) if raw.get(r.name) != r.value]
 
 
 def clamped_uav(profile: AutopilotProfile, raw: dict[str, float], uav: Uav) -> Uav:
@@ -177,12 +179,13 @@ def prepare(
             raise NoAutopilot(f"no autopilot HEARTBEAT on {url} within {timeout_s:.0f} s")
         log.warning("waiting for the autopilot's heartbeat on %s (%.0f s)", url, waited)
     profile: AutopilotProfile = link.profile  # type: ignore[attr-defined]
-    names = [p.name for p in profile.limit_params] + [r.name for r in profile.required_params]
+    link_loss = mission.autopilot.link_loss
+    names = [p.name for p in profile.limit_params] + [r.name for r in profile.required_params(link_loss)]
     raw = d.read(names)
     types = dict(link.param_types)  # type: ignore[attr-defined]
     policy = mission.autopilot.limits
     short = assess(profile, raw, mission.uav)
-    wrong = wrong_required(profile, raw)
+    wrong = wrong_required(profile, raw, link_loss)
     notes = [f"{profile.kind.value}: {', '.join(f'{n}={v:g}' for n, v in raw.items())}"]
     restore: dict[str, tuple[float, int]] = {}
     if policy is LimitPolicy.REFUSE and (short or wrong):

@@ -88,7 +88,8 @@ class LoopConfig:
     autopilot left the external mode after a gap in the stream or the link (its
     failsafe), the plan is dropped; the vehicle is held where it would stop,
     re-enters the external mode with a pre-stream if it left it, and once within
-    ``settle_m`` and ``settle_m_s`` of rest there, a new plan starts from it. A
+    ``settle_m`` and ``settle_m_s`` of rest there, a new plan starts from it. With no position from the
+    autopilot for ``blind_after_s``, setpoints and plans stop until positions return, then it recovers. A
     mode change with the stream and link intact is the operator's: no recovery.
     """
 
@@ -109,6 +110,7 @@ class LoopConfig:
     late_tolerance_s: float = 0.05
     join_tolerance_m: float = 0.5
     stall_s: float = 0.5
+    blind_after_s: float = 1.0
     recover_error_m: float = 25.0
     settle_m: float = 3.0
     settle_m_s: float = 1.0
@@ -181,6 +183,17 @@ class Stats:
     setpoint_max_jump_m: float = 0.0
     recoveries: int = 0
     stale_plans: int = 0  # results of requests made before a recovery: dropped
+    link_losses: int = 0
+    report_max_gap_s: float = 0.0  # the longest the loop went without a sample from Zenoh, in flight
+    link_outages_s: list[float] = field(default_factory=list)
+    attached: bool = False  # a restarted companion that took over a vehicle in the air
+
+
+@dataclass(frozen=True)
+class Resume:
+    """What a restarted companion carries over from its journal: the mission's start (loop clock, s)."""
+
+    mission_start_s: float | None  # None: killed before its first plan
 
 
 def _within(vector: np.ndarray, limit: float) -> np.ndarray:
@@ -202,6 +215,7 @@ class FlightLoop:
         clock: Callable[[], float] = time.time,
         truth_epoch_s: float | None = None,
         executor: PlanExecutor | None = None,
+        resume: Resume | None = None,
     ) -> None:
         self.mission, self.link, self.ingest, self.drain, self.sink = mission, link, ingest, drain, sink
         self.cfg = config
@@ -241,6 +255,9 @@ class FlightLoop:
         self._generation = 0  # bumped by each recovery; results of older requests are dropped
         self._request_generation: dict[int, int] = {}
         self._resuming = False  # after a recovery: the next plan starts at rest at the hold point
+        self._link_lost_s: float | None = None  # when the link was last heard, while it is lost
+        self._blind_s: float | None = None  # when the last position came, while none comes
+        self.resume = resume
 
     # -------------------------------------------------------------- helpers
     @property
@@ -481,7 +498,10 @@ class FlightLoop:
         since = now - (self._phase_since if self._phase_since is not None else now)
         if self.phase is Phase.WAIT_LINK:
             if self.link.connected(now, self.cfg.link_timeout_s) and t.home_received and t.position_m is not None:
-                self._set_phase(Phase.ARM, now)
+                if self.resume is not None and t.armed and not t.on_ground:
+                    self._attach(now)
+                else:
+                    self._set_phase(Phase.ARM, now)
             elif since > self.cfg.link_wait_s:
                 log.error("no autopilot on %s after %.0f s", self.link.url, self.cfg.link_wait_s)
                 self._finish(ExitReason.LINK_LOST, now)
@@ -492,10 +512,7 @@ class FlightLoop:
                     "event", text=f"waiting for the autopilot's {what} on {self.link.url} ({since:.0f} s)", level="WARN"
                 )
             return
-        resumed = now - self._resumed_s <= self.cfg.link_timeout_s  # after a stall: the backlog is still coming in
-        if not self.link.connected(now, self.cfg.link_timeout_s) and self.phase is not Phase.DONE and not resumed:
-            log.error("no heartbeat from the autopilot for %.1f s", self.cfg.link_timeout_s)
-            self._finish(ExitReason.LINK_LOST, now)
+        if self._link_down(now):
             return
         if self.phase is Phase.ARM:
             if t.armed:
@@ -519,6 +536,8 @@ class FlightLoop:
             elif self._retry(now):
                 self.link.offboard()
         elif self.phase is Phase.FLY:
+            if self._blind_s is not None:
+                return  # no setpoints, no plans: the autopilot's failsafe flies until telemetry is back
             if (
                 self.plan is None
                 and not self._pending_first
@@ -560,6 +579,85 @@ class FlightLoop:
             elif t.mode is not FlightMode.LAND and self._retry(now):
                 self.link.land()
 
+    def _watch_telemetry(self, now: float) -> None:
+        """Flying blind (no position for ``blind_after_s``: the link is down or the autopilot silent), setpoints stop;
+        a setpoint computed without news of the vehicle could pull it anywhere when the link comes back (PX4
+        re-enters Offboard by itself as soon as they arrive). When positions come back: recover from there."""
+        stale = now - self.link.telemetry.position_stamp_s > self.cfg.blind_after_s
+        if stale and self._blind_s is None and self.phase is Phase.FLY:
+            self._blind_s = self.link.telemetry.position_stamp_s
+            self.sink("event", text="no telemetry: setpoints stop, the autopilot's failsafe flies", level="WARN")
+        elif not stale and self._blind_s is not None:
+            blind_s, self._blind_s = now - self._blind_s, None
+            if self.phase is Phase.FLY and self.stats.recoveries < self.cfg.max_recoveries:
+                self._recover(now, f"no telemetry for {blind_s:.1f} s")
+
+    def _link_down(self, now: float) -> bool:
+        """While the link is lost: True (the phases wait). Before take-off a lost link ends the mission; in
+        the air the autopilot's failsafe (``autopilot.link_loss``) flies while the loop waits up to
+        ``link_loss_timeout_s`` for the link, then recovers from wherever the vehicle is."""
+        resumed = now - self._resumed_s <= self.cfg.link_timeout_s  # after a stall: the backlog is still coming in
+        if self.link.connected(now, self.cfg.link_timeout_s) or resumed or self.phase is Phase.DONE:
+            if self._link_lost_s is not None:
+                self._link_back(now)
+            return False
+        if self.phase in (Phase.WAIT_LINK, Phase.ARM):
+            log.error("no heartbeat from the autopilot for %.1f s", self.cfg.link_timeout_s)
+            self._finish(ExitReason.LINK_LOST, now)
+            return True
+        policy = self.mission.autopilot
+        if self._link_lost_s is None:
+            heard = self.link.telemetry.heartbeat_s
+            self._link_lost_s = heard if math.isfinite(heard) else now
+            self.stats.link_losses += 1
+            self.sink(
+                "event",
+                text=f"link lost: no heartbeat for {now - self._link_lost_s:.1f} s; the autopilot's failsafe "
+                f"({policy.link_loss.value}) flies, waiting up to {policy.link_loss_timeout_s:g} s",
+                level="WARN",
+            )
+        elif now - self._link_lost_s > policy.link_loss_timeout_s:
+            log.error("the link did not come back within %.0f s", policy.link_loss_timeout_s)
+            self._finish(ExitReason.LINK_LOST, now)
+            return True
+        return True
+
+    def _link_back(self, now: float) -> None:
+        assert self._link_lost_s is not None
+        down_s, self._link_lost_s = now - self._link_lost_s, None
+        self.stats.link_outages_s.append(down_s)
+        t = self.link.telemetry
+        self.sink(
+            "event",
+            text=f"link back after {down_s:.1f} s: autopilot in {t.mode_name}, {'armed' if t.armed else 'disarmed'}",
+            level="WARN",
+        )
+        if not t.armed:  # its failsafe landed it
+            self._finish(ExitReason.LINK_LOST, now)
+        elif (
+            self.phase in (Phase.PRESTREAM, Phase.OFFBOARD, Phase.FLY)
+            and not self._resuming  # (already recovering: telemetry came back before the heartbeat)
+            and self.stats.recoveries < self.cfg.max_recoveries
+        ):
+            self._recover(now, f"the link was lost for {down_s:.1f} s")
+
+    def _attach(self, now: float) -> None:
+        """A restarted companion finds the vehicle in the air: no arming, no take-off; hold where it stops,
+        take the external mode back and plan from there."""
+        assert self.resume is not None and self.link.telemetry.position_m is not None
+        t = self.link.telemetry
+        if self.resume.mission_start_s is not None:
+            self.stats.mission_start_s = self.resume.mission_start_s
+        self.stats.attached = True
+        self.sink(
+            "event",
+            text=f"attached to the vehicle in the air ({t.mode_name}) at mission time {self.mission_time(now):.1f} s",
+            level="WARN",
+        )
+        self._pending_first, self._next_first, self._resuming = False, now, True
+        self._hold_m = self._stop_point() if t.velocity_m_s is not None else t.position_m.copy()
+        self._set_phase(Phase.FLY if t.in_offboard else Phase.PRESTREAM, now)
+
     def _stop_point(self) -> np.ndarray:
         """Where the vehicle comes to rest braking at the mission's acceleration, within the altitude band."""
         t, u = self.link.telemetry, self.mission.uav
@@ -583,6 +681,8 @@ class FlightLoop:
     def _far_off(self, now: float) -> bool:
         t, plan = self.link.telemetry, self._plan_at(now)
         if plan is None or t.position_m is None or now < plan.t0_s:
+            return False
+        if now - t.position_stamp_s > self.cfg.stall_s:  # no news of the vehicle: a gap, not a tracking error
             return False
         here = plan.trajectory.sample(now - plan.t0_s).position_m
         return bool(np.linalg.norm(t.position_m - here) > self.cfg.recover_error_m)
@@ -624,11 +724,15 @@ class FlightLoop:
             self._resumed_s = now
         self.link.poll(now)
         if self.drain(self.ingest, now):
+            if self.stats.mission_start_s is not None and now > self.stats.mission_start_s:
+                gap = now - max(self._last_report_s, self.stats.mission_start_s)
+                self.stats.report_max_gap_s = max(self.stats.report_max_gap_s, gap)
             self._last_report_s = now
         if now >= self._next_heartbeat:
             self._next_heartbeat = now + 1.0
             self.link.heartbeat()
         self._collect(now)
+        self._watch_telemetry(now)
         if stalled and self.phase is Phase.FLY and self.stats.recoveries < self.cfg.max_recoveries:
             self._recover(now, f"the loop stalled for {gap_s:.1f} s")
         self._step_phase(now)
@@ -689,6 +793,10 @@ class FlightLoop:
             "setpoint_max_jump_m": s.setpoint_max_jump_m,
             "recoveries": s.recoveries,
             "stale_plans": s.stale_plans,
+            "link_losses": s.link_losses,
+            "report_max_gap_s": s.report_max_gap_s,
+            "link_outages_s": s.link_outages_s,
+            "attached_in_air": s.attached,
             "setpoint_jitter_p99_ms": float(np.percentile(np.abs(gaps - 1.0 / self.cfg.setpoint_hz), 99) * 1e3)
             if gaps.size
             else None,

@@ -16,6 +16,10 @@ from typing import Any
 HUB_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
+#: How a peer retries its hub after a lost link: within a second, not Zenoh's default back-off to 4 s.
+RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
+
+
 class Role(Enum):
     HUB = "hub"  # listens (the companion)
     PEER = "peer"  # connects to the hub (simulator world, radio drivers, relays)
@@ -57,4 +61,5 @@ def config(role: Role, config_file: str | Path | None = None, endpoint: str = HU
         cfg.insert_json5("listen/endpoints", "[]")
         cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
         cfg.insert_json5("connect/timeout_ms", "-1")  # keep retrying until the hub answers
+        cfg.insert_json5("connect/retry", json.dumps(RECONNECT))
     return cfg

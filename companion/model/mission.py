@@ -55,11 +55,30 @@ class LimitPolicy(enum.Enum):
     REFUSE = "refuse"  # refuse to start, naming the parameter
 
 
+class LinkLoss(enum.Enum):
+    """What the autopilot does when the companion's setpoints stop (a lost link, a dead companion)."""
+
+    HOLD = "hold"  # stop and hover where it is, for the companion to come back
+    LAND = "land"  # land where it is
+    RETURN = "return"  # return to home and land
+
+
 @dataclass(frozen=True)
 class AutopilotConfig:
-    """``[autopilot]``: how the companion treats the autopilot's own limits."""
+    """``[autopilot]``: how the companion treats the autopilot's limits and a lost link.
+
+    ``link_loss`` is set on the autopilot before flight (its failsafe acts
+    without the companion); ``link_loss_timeout_s`` is how long the companion
+    waits for a lost link to come back before it gives the mission up.
+    """
 
     limits: LimitPolicy = LimitPolicy.SET
+    link_loss: LinkLoss = LinkLoss.HOLD
+    link_loss_timeout_s: float = 60.0
+
+    def __post_init__(self) -> None:
+        if not self.link_loss_timeout_s > 0.0:
+            raise ValueError("autopilot.link_loss_timeout_s must be positive")
 
 
 @dataclass(frozen=True)
@@ -327,12 +346,19 @@ def _parse_mission(r: _Reader) -> Mission:
     ap = r.table("autopilot", optional=True)
     autopilot = AutopilotConfig()
     if ap is not None:
-        ap.reject_unknown({"limits"})
+        ap.reject_unknown({"limits", "link_loss", "link_loss_timeout_s"})
         name = ap.string("limits", LimitPolicy.SET.value)
         try:
-            autopilot = AutopilotConfig(LimitPolicy(name))
+            policy = LimitPolicy(name)
         except ValueError:
             ap.fail(f"expected one of {', '.join(p.value for p in LimitPolicy)}, not {name!r}", "limits")
+        action = ap.string("link_loss", LinkLoss.HOLD.value)
+        try:
+            link_loss = LinkLoss(action)
+        except ValueError:
+            ap.fail(f"expected one of {', '.join(a.value for a in LinkLoss)}, not {action!r}", "link_loss")
+        timeout_s = ap.number("link_loss_timeout_s", 60.0, lo=1.0, hi=3600.0)
+        autopilot = AutopilotConfig(policy, link_loss, timeout_s)
     o = r.table("origin", optional=True)
     origin = Origin()
     if o is not None:
