@@ -25,7 +25,11 @@ def test_fault_specs_parse_with_defaults() -> None:
     assert FaultSpec.parse("companion-kill@25s").duration_s == 2.0  # restarted 2 s later
     assert FaultSpec.parse("report-noise@18s").end_s == 23.0
     assert FaultSpec.parse("planner-stall@12s:2s").text == "planner-stall@12s:2s"
-    for bad, words in (("bogus@1s", "unknown kind"), ("mavlink-outage", "KIND@START"), ("zenoh-outage@-1s", "expected")):
+    for bad, words in (
+        ("bogus@1s", "unknown kind"),
+        ("mavlink-outage", "KIND@START"),
+        ("zenoh-outage@-1s", "expected"),
+    ):
         with pytest.raises(FaultSpecError, match=words):
             FaultSpec.parse(bad)
 

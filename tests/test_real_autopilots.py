@@ -138,3 +138,40 @@ def test_refused_limit_parameter(kind: str, tmp_path: Path) -> None:
     # nothing was flown: never armed
     rows = truth_rows(out) if (out / "truth.jsonl").exists() else []
     assert not any(r["armed"] for r in rows)
+
+
+INSTANCE |= {"outage": 6, "kill": 7}
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_mavlink_outage_on_the_real_autopilot(kind: str, tmp_path: Path) -> None:
+    """5 s of nothing either way through the relay: PX4 leaves Offboard for Hold, ArduCopter's Guided stops at
+    GUID_TIMEOUT; the companion recovers from where the vehicle is and completes."""
+    out = tmp_path / kind
+    code, stdout = fly(kind, out, "outage", "--fault", "mavlink-outage@20s:5s")
+    assert code == 0, stdout + log_of(out)
+    summary = check_flight(out, max_gap_ms=5000.0)
+    (fault,) = summary["faults"]
+    assert fault["relay"]["dropped"] > 100 and fault["response"]["link_losses"] == 1
+    assert fault["response"]["recoveries"] >= 1 and all(v == 0.0 for v in fault["bits_lost"].values())
+    if kind == "px4":  # its failsafe, seen in its own telemetry
+        start = json.loads((out / "companion.json").read_text())["mission_start_wall_s"]
+        modes = {r["mode"] for r in truth_rows(out) if start + 22.5 <= r["wall_s"] <= start + 25.0}
+        assert any("LOITER" in m for m in modes), modes
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_companion_kill_on_the_real_autopilot(kind: str, tmp_path: Path) -> None:
+    """SIGKILL at 25 s, restart 2 s later with --resume: attached in the air, no second take-off, completes."""
+    out = tmp_path / kind
+    code, stdout = fly(kind, out, "kill", "--fault", "companion-kill@25s")
+    assert code == 0, stdout + log_of(out)
+    summary = check_flight(out)
+    (fault,) = summary["faults"]
+    assert fault["response"]["resumed"] and fault["response"]["attached_in_air"]
+    rows = truth_rows(out)
+    armed = np.array([r["armed"] for r in rows], dtype=int)
+    assert np.count_nonzero(np.diff(armed) == 1) <= 1  # armed once
+    # the parameters changed by the first companion are restored by the second, to their values before it
+    limits = summary["autopilot_limits"]
+    assert limits["restored"] and not limits["not_restored"]
