@@ -23,6 +23,7 @@ from companion.flight.recording import Recorder
 from companion.model import bus
 from companion.model.faults import FaultSpec
 from companion.model.mission import Mission
+from companion.model.signing import SigningKey
 from companion.planning.corridor import boundary_at_altitude
 from companion.planning.faulty import PLANNER_FAULTS, FaultyPlanner
 from companion.planning.planners import make_planner
@@ -164,6 +165,7 @@ def run(
     autopilot: AutopilotKind | None = None,
     resume: bool = False,
     faults: tuple[FaultSpec, ...] = (),
+    signing_key: SigningKey | None = None,
 ) -> tuple[ExitReason, dict]:
     """Fly the mission; returns the exit reason and the loop's summary (also written to out_dir).
 
@@ -196,7 +198,7 @@ def run(
     rrd = out_dir / ("companion.resumed.rrd" if resume else "companion.rrd")
     recorder = Recorder(rrd, recording_id or str(uuid.uuid4()))
     writer = journal.Journal(journal_path)
-    link = VehicleLink(mavlink_url, mission, autopilot=autopilot)
+    link = VehicleLink(mavlink_url, mission, autopilot=autopilot, signing_key=signing_key)
     session = None
     inbox = Inbox(mission.name)
     recorder.open()
@@ -280,6 +282,8 @@ def run(
             "journal": {"file": str(journal_path), "records_written": writer.written}
             | ({"resumed_records": resumed.records, "resumed_skipped": resumed.skipped} if resumed else {}),
             "injected_faults": faulty.injected if faulty is not None else [],
+            "mavlink_signing": signing_key is not None,
+            "unsigned_rejected": link.unsigned_rejected,
         }
         (out_dir / "companion.json").write_text(json.dumps(summary, indent=1) + "\n")
         return reason, summary

@@ -115,6 +115,7 @@ def _burst_on_sigusr1(runner: object, duration_s: float | None) -> None:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
+    from companion.model.signing import SigningKey
     from sim.app import Simulator  # the simulator is imported only by this subcommand
 
     mission = _mission(args.mission, args.node_power_mw)
@@ -126,6 +127,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         rerun_out=args.rerun_out,
         recording_id=args.recording_id,
         epoch_s=args.epoch_s,
+        signing_key=SigningKey.load(args.signing_key) if args.signing_key else None,
     )
     _burst_on_sigusr1(sim, args.report_noise_s)
     sim.run(_stop_on_signals())
@@ -155,6 +157,7 @@ def cmd_companion(args: argparse.Namespace) -> int:
     from companion.flight.autopilots import AutopilotKind
     from companion.flight.loop import ExitReason
     from companion.model.faults import FaultSpec
+    from companion.model.signing import SigningKey
 
     mission = _mission(args.mission, args.node_power_mw)
     print(f"corridor companion: {mission.name}, autopilot on {args.mavlink}, writing {args.out}", flush=True)
@@ -172,6 +175,7 @@ def cmd_companion(args: argparse.Namespace) -> int:
         None if args.autopilot == "auto" else AutopilotKind(args.autopilot),
         resume=args.resume,
         faults=tuple(FaultSpec.parse(f) for f in args.inject_fault),
+        signing_key=SigningKey.load(args.signing_key) if args.signing_key else None,
     )
     print(
         f"corridor companion: exit: {reason.value}"
@@ -184,6 +188,12 @@ def cmd_companion(args: argparse.Namespace) -> int:
 def cmd_sitl(args: argparse.Namespace) -> int:
     from companion import sitl
     from companion.model.faults import FaultSpec
+    from companion.model.signing import SigningError, SigningKey
+
+    if args.signing_key:
+        if args.autopilot != "builtin":
+            raise SigningError("--signing-key: the real SITL autopilots are started unsigned (builtin only)")
+        SigningKey.load(args.signing_key)  # refuse a bad key before starting anything
 
     _mission(args.mission, args.node_power_mw)  # validate before starting anything
     return sitl.run(
@@ -195,6 +205,8 @@ def cmd_sitl(args: argparse.Namespace) -> int:
         autopilot=args.autopilot,
         instance=args.instance,
         faults=tuple(FaultSpec.parse(f) for f in args.fault),
+        signing_key=args.signing_key,
+        gcs_port=args.gcs_port,
     )
 
 
@@ -260,6 +272,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="fault injection: on SIGUSR1, every report is 40 m off for this many seconds",
     )
+    s.add_argument(
+        "--signing-key",
+        default=None,
+        metavar="FILE",
+        help="MAVLink 2 signing with this 32-byte key (raw or 64 hex digits, mode 0600); unsigned messages dropped",
+    )
     s.set_defaults(func=cmd_sim)
 
     c = sub.add_parser("companion", help="the flight process: ingest, replanning loop, setpoints, recording")
@@ -290,6 +308,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         metavar="SPEC",
         help="fault injection: wrap the planner (planner-error@T, planner-stall@T:D), repeatable",
+    )
+    c.add_argument(
+        "--signing-key",
+        default=None,
+        metavar="FILE",
+        help="MAVLink 2 signing with this 32-byte key (raw or 64 hex digits, mode 0600); unsigned messages dropped",
     )
     c.set_defaults(func=cmd_companion)
 
@@ -337,6 +361,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="inject a fault at a mission time, repeatable: mavlink-outage@20s:5s, zenoh-outage@15s:10s, "
         "planner-error@10s, planner-stall@12s:2s, companion-kill@25s, report-noise@18s:5s",
     )
+    t.add_argument("--signing-key", default=None, metavar="FILE", help="MAVLink 2 signing (built-in simulator)")
+    t.add_argument("--gcs-port", type=int, default=None, help="the built-in simulator also serves a GCS on this port")
     t.set_defaults(func=cmd_sitl)
 
     e = sub.add_parser("eval", help="planners × node powers × seeds in-process on a virtual clock")
@@ -366,11 +392,12 @@ def main(argv: list[str] | None = None) -> int:
     from companion.flight.limits import LimitsRefused
     from companion.model.faults import FaultSpecError
     from companion.model.mission import MissionError
+    from companion.model.signing import SigningError
     from companion.planning.planners import PlannerError
 
     try:
         return int(args.func(args))
-    except (MissionError, PlannerError, FaultSpecError, JournalError) as exc:
+    except (MissionError, PlannerError, FaultSpecError, JournalError, SigningError) as exc:
         print(f"corridor: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except LimitsRefused as exc:

@@ -120,6 +120,8 @@ def run(
     instance: int = 0,
     autopilot_params: dict | None = None,
     faults: tuple[FaultSpec, ...] = (),
+    signing_key: str | None = None,
+    gcs_port: int | None = None,
 ) -> int:
     """Fly one mission through separate processes; ``autopilot`` is builtin, px4 or ardupilot.
 
@@ -131,7 +133,9 @@ def run(
     link outages by relays between the processes, a kill by SIGKILL and a restart
     with ``--resume``, report noise by the simulated sensor, planner faults by the
     companion's planner wrapper. summary.json's ``faults`` says what was done and
-    how the companion met each one.
+    how the companion met each one. ``signing_key``: MAVLink 2 signing between the
+    companion and the built-in simulator; ``gcs_port``: the simulator also serves
+    a ground station on this UDP port (as PX4's 14550), signed like the rest.
     """
     mission = Mission.from_file(mission_path)
     if node_power_mw is not None:
@@ -157,6 +161,10 @@ def run(
             sim_port = free_port(socket.SOCK_DGRAM)
             relays[FaultKind.MAVLINK_OUTAGE] = UdpRelay(sim_port, mav_port)
         sim_cmd = [*py, "sim", mission_path, "--mavlink", f"udpout:127.0.0.1:{sim_port}"]
+        if gcs_port is not None:
+            sim_cmd += ["--mavlink", f"udpin:127.0.0.1:{gcs_port}"]
+        if signing_key is not None:
+            sim_cmd += ["--signing-key", signing_key]
         comp_url, link_wait = f"udpin:127.0.0.1:{mav_port}", 30.0
     else:
         kind = AutopilotKind(autopilot)
@@ -201,6 +209,8 @@ def run(
             comp_cmd += ["--inject-fault", f.text]
     if external is not None:
         comp_cmd += ["--autopilot", autopilot]
+    if signing_key is not None:
+        comp_cmd += ["--signing-key", signing_key]
     sim_log, comp_log = (out / "sim.log").open("w"), (out / "companion.log").open("w")
     print(
         f"corridor sitl: {mission.name}, planner {planner}, autopilot {autopilot}, MAVLink {comp_url}, "
@@ -292,6 +302,8 @@ def run(
     summary = summarize(mission, truth, companion)
     summary["autopilot"] = companion.get("autopilot", autopilot)
     summary["autopilot_limits"] = companion.get("autopilot_limits")
+    summary["mavlink_signing"] = companion.get("mavlink_signing", False)
+    summary["unsigned_rejected"] = companion.get("unsigned_rejected", 0)
     world_path = out / "world.json"
     if world_path.exists():
         summary["world"] = json.loads(world_path.read_text())

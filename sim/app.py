@@ -8,6 +8,7 @@ opened in :meth:`Simulator.run`, never in the constructor.
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 import time
@@ -15,6 +16,7 @@ from pathlib import Path
 
 from companion.model import bus
 from companion.model.mission import Mission
+from companion.model.signing import SigningKey
 from sim.autopilot import Autopilot
 from sim.feed import VehicleSample, WorldFeed, open_recorder, zenoh_publish
 from sim.mavlink_server import Link, MavlinkServer
@@ -36,7 +38,9 @@ class Simulator:
         rerun_out: str | Path | None = None,
         recording_id: str | None = None,
         epoch_s: float | None = None,
+        signing_key: SigningKey | None = None,
     ) -> None:
+        """``signing_key``: MAVLink 2 signing on every link (unsigned commands and setpoints are dropped)."""
         if rate_hz < 200.0:
             raise ValueError("the physics runs at 200 Hz or more")
         self.mission = mission
@@ -50,12 +54,13 @@ class Simulator:
         self.rerun_out = Path(rerun_out) if rerun_out else None
         self.recording_id = recording_id
         self.epoch_s = epoch_s
+        self.signing_key = signing_key
 
     def run(self, stop: threading.Event) -> None:
         """Run until ``stop`` is set; closes every connection on the way out."""
         import zenoh
 
-        links = [Link(url) for url in self.urls]
+        links = [Link(url, self.signing_key) for url in self.urls]
         for link in links:
             link.open()
         server = MavlinkServer(self.autopilot, links)
@@ -98,6 +103,11 @@ class Simulator:
                 recorder.close()
             if self.truth_out is not None:
                 feed.write_truth(self.truth_out)
+                world_json = self.truth_out.with_name("world.json")
+                counters = json.loads(world_json.read_text())
+                counters["mavlink_received"] = server.counters.received
+                counters["mavlink_rejected"] = dict(server.counters.rejected)
+                world_json.write_text(json.dumps(counters, indent=1) + "\n")
             log.info(
                 "simulator stopped after %.1f s; %d MAVLink messages, rejected %s",
                 sim_t,

@@ -21,7 +21,8 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.model import frames
+from companion.model import frames, signing
+from companion.model.signing import SigningKey
 from sim.autopilot import Autopilot, Mode, Result, Severity
 from sim.mission_protocol import MissionProtocol
 from sim.vehicle import Setpoint
@@ -70,8 +71,9 @@ SETPOINT_LIMITS = {"position_m": 1e6, "velocity_m_s": 200.0, "acceleration_m_s2"
 class Link:
     """One pymavlink connection (udpin/udpout/tcp/serial URL). Opened by :meth:`open`."""
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, signing_key: SigningKey | None = None) -> None:
         self.url = url
+        self.signing_key = signing_key
         self.conn: Any = None
 
     def open(self) -> None:
@@ -79,6 +81,8 @@ class Link:
             self.url, source_system=SYSTEM_ID, source_component=COMPONENT_ID, dialect="common", autoreconnect=True
         )
         self.conn.mav.robust_parsing = True
+        if self.signing_key is not None:  # as PX4 and ArduPilot: HEARTBEAT and RADIO_STATUS may come unsigned
+            signing.setup(self.conn, self.signing_key, time.time(), signing.AUTOPILOT_UNSIGNED_IDS)
 
     def poll(self, limit: int = 500) -> list[Any]:
         out = []
@@ -101,6 +105,8 @@ class Link:
 
     def close(self) -> None:
         if self.conn is not None:
+            if self.signing_key is not None:
+                signing.persist_timestamp(self.signing_key, self.conn)
             self.conn.close()
             self.conn = None
 
@@ -157,7 +163,11 @@ class MavlinkServer:
         kind = msg.get_type()
         try:
             if kind == "BAD_DATA":
-                self.counters.reject("bad_data")
+                unsigned = "signature" in str(getattr(msg, "reason", ""))
+                if unsigned:
+                    self._reject("unsigned", "dropped an unsigned or wrongly signed message", now_s)
+                else:
+                    self.counters.reject("bad_data")
             elif kind in ("COMMAND_LONG", "COMMAND_INT"):
                 self._command(link, msg, now_s)
             elif kind == "SET_POSITION_TARGET_LOCAL_NED":

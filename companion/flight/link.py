@@ -31,8 +31,9 @@ from companion.flight.autopilots import (
     FlightMode,
     profile_for_heartbeat,
 )
-from companion.model import frames
+from companion.model import frames, signing
 from companion.model.mission import Mission
+from companion.model.signing import SigningKey
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +92,7 @@ class VehicleLink:
         system_id: int = SYSTEM_ID,
         component_id: int = COMPONENT_ID,
         autopilot: AutopilotKind | None = None,
+        signing_key: SigningKey | None = None,
     ) -> None:
         if (system_id, component_id) in ((245, 190), (255, 190), (1, 1)):
             raise ValueError(f"MAVLink ids {system_id}/{component_id} are reserved for a GCS or the autopilot")
@@ -112,6 +114,9 @@ class VehicleLink:
         self.foreign_heartbeats = 0
         self._next_streams = -math.inf
         self.on_position: Any = None  # called with (position_m, velocity_m_s, now_s) on every sample
+        self.signing_key = signing_key  # MAVLink 2 signing: sign all, accept only signed messages
+        self.unsigned_rejected = 0
+        self._next_persist = -math.inf
 
     def open(self, timeout_s: float = 30.0) -> None:
         """Open the connection; a TCP server that is not listening yet is retried for ``timeout_s``."""
@@ -125,6 +130,8 @@ class VehicleLink:
                     dialect="common",
                     autoreconnect=True,
                 )
+                if self.signing_key is not None:
+                    signing.setup(self.conn, self.signing_key, time.time(), link_id=1)
                 return
             except OSError as exc:
                 if time.monotonic() >= deadline:
@@ -133,6 +140,8 @@ class VehicleLink:
 
     def close(self) -> None:
         if self.conn is not None:
+            if self.signing_key is not None:
+                signing.persist_timestamp(self.signing_key, self.conn)
             self.conn.close()
             self.conn = None
 
@@ -154,6 +163,9 @@ class VehicleLink:
                 self.bad_messages += 1
                 log.debug("dropped malformed %s: %s", msg.get_type(), exc)
         self._keep_streams(now_s)
+        if self.signing_key is not None and now_s >= self._next_persist:
+            self._next_persist = now_s + 10.0
+            signing.persist_timestamp(self.signing_key, self.conn)
 
     def _keep_streams(self, now_s: float) -> None:
         """Ask for the telemetry the loop needs while it is missing or stale (after a link outage too)."""
@@ -174,6 +186,10 @@ class VehicleLink:
         kind = msg.get_type()
         if kind == "BAD_DATA":
             self.bad_messages += 1
+            if "signature" in str(getattr(msg, "reason", "")):
+                self.unsigned_rejected += 1
+                if self.unsigned_rejected in (1, 10, 100, 1000):
+                    log.warning("dropped %d unsigned or wrongly signed MAVLink messages", self.unsigned_rejected)
             return
         if msg.get_srcComponent() != mavlink.MAV_COMP_ID_AUTOPILOT1 and kind != "COMMAND_ACK":
             return
