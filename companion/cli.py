@@ -207,6 +207,7 @@ def cmd_sitl(args: argparse.Namespace) -> int:
         faults=tuple(FaultSpec.parse(f) for f in args.fault),
         signing_key=args.signing_key,
         gcs_port=args.gcs_port,
+        zenoh_secure=Path(args.zenoh_secure) if args.zenoh_secure else None,
     )
 
 
@@ -363,6 +364,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument("--signing-key", default=None, metavar="FILE", help="MAVLink 2 signing (built-in simulator)")
     t.add_argument("--gcs-port", type=int, default=None, help="the built-in simulator also serves a GCS on this port")
+    t.add_argument(
+        "--zenoh-secure",
+        default=None,
+        metavar="DIR",
+        help="Zenoh with authentication and access control from DIR's configs (e.g. deploy/zenoh)",
+    )
     t.set_defaults(func=cmd_sitl)
 
     e = sub.add_parser("eval", help="planners × node powers × seeds in-process on a virtual clock")

@@ -50,11 +50,31 @@ def _zenoh_files(out: Path, port: int, peer_port: int | None = None) -> tuple[Pa
     return hub, peer
 
 
+def secure_zenoh_files(out: Path, shipped: Path, port: int, peer_port: int | None = None) -> tuple[Path, Path, Path]:
+    """The shipped authenticated, access-controlled configs (``deploy/zenoh``) on this flight's ports:
+    the companion's (hub), the simulator's and an observer's (progress)."""
+    written = []
+    for name in ("companion", "sim", "observer"):
+        cfg = json.loads((shipped / f"{name}.json5").read_text())
+        if cfg.get("listen", {}).get("endpoints"):
+            cfg["listen"]["endpoints"] = [f"tcp/127.0.0.1:{port}"]
+        if "connect" in cfg:
+            cfg["connect"]["endpoints"] = [f"tcp/127.0.0.1:{peer_port if name == 'sim' and peer_port else port}"]
+        auth = cfg.get("transport", {}).get("auth", {}).get("usrpwd", {})
+        if "dictionary_file" in auth:
+            auth["dictionary_file"] = str((shipped / auth["dictionary_file"]).resolve())
+        path = out / f"zenoh-{name}.json5"
+        path.write_text(json.dumps(cfg, indent=1))
+        path.chmod(0o600)  # it holds a password
+        written.append(path)
+    return written[0], written[1], written[2]
+
+
 class _Progress:
     """Prints the companion's status (from Zenoh) about once a second."""
 
-    def __init__(self, mission: Mission, hub_port: int) -> None:
-        self.mission, self.hub_port = mission, hub_port
+    def __init__(self, mission: Mission, hub_port: int, config_file: Path | None = None) -> None:
+        self.mission, self.hub_port, self.config_file = mission, hub_port, config_file
         self.last: dict | None = None
         self._lock = threading.Lock()
         self._session: Any = None
@@ -63,7 +83,9 @@ class _Progress:
     def start(self) -> None:
         import zenoh
 
-        self._session = zenoh.open(bus.config(bus.Role.PEER, endpoint=f"tcp/127.0.0.1:{self.hub_port}"))
+        self._session = zenoh.open(
+            bus.config(bus.Role.PEER, self.config_file, endpoint=f"tcp/127.0.0.1:{self.hub_port}")
+        )
         self._sub = self._session.declare_subscriber(bus.uav_key(self.mission.name, "*", "status"), self._on)
 
     def _on(self, sample: Any) -> None:
@@ -122,6 +144,7 @@ def run(
     faults: tuple[FaultSpec, ...] = (),
     signing_key: str | None = None,
     gcs_port: int | None = None,
+    zenoh_secure: Path | None = None,
 ) -> int:
     """Fly one mission through separate processes; ``autopilot`` is builtin, px4 or ardupilot.
 
@@ -136,6 +159,9 @@ def run(
     how the companion met each one. ``signing_key``: MAVLink 2 signing between the
     companion and the built-in simulator; ``gcs_port``: the simulator also serves
     a ground station on this UDP port (as PX4's 14550), signed like the rest.
+    ``zenoh_secure``: a directory of Zenoh configs as ``deploy/zenoh`` (user/password
+    authentication and an access-control list at the companion) instead of the open
+    loopback default.
     """
     mission = Mission.from_file(mission_path)
     if node_power_mw is not None:
@@ -148,7 +174,11 @@ def run(
     if FaultKind.ZENOH_OUTAGE in kinds:
         zenoh_peer_port = free_port(socket.SOCK_STREAM)
         relays[FaultKind.ZENOH_OUTAGE] = TcpRelay(zenoh_peer_port, zenoh_port, "zenoh relay", cut_connections=True)
-    hub_cfg, peer_cfg = _zenoh_files(out, zenoh_port, zenoh_peer_port)
+    observer_cfg = None
+    if zenoh_secure is not None:
+        hub_cfg, peer_cfg, observer_cfg = secure_zenoh_files(out, zenoh_secure, zenoh_port, zenoh_peer_port)
+    else:
+        hub_cfg, peer_cfg = _zenoh_files(out, zenoh_port, zenoh_peer_port)
     recording_id, epoch = str(uuid.uuid4()), time.time()
     common = ["--recording-id", recording_id, "--epoch-s", repr(epoch)]
     if node_power_mw is not None:
@@ -224,7 +254,7 @@ def run(
     procs: dict[str, subprocess.Popen] = {}
     procs["comp"] = subprocess.Popen(comp_cmd, stdout=comp_log, stderr=subprocess.STDOUT)
     procs["sim"] = sim = subprocess.Popen(sim_cmd, stdout=sim_log, stderr=subprocess.STDOUT)
-    progress = _Progress(mission, zenoh_port)
+    progress = _Progress(mission, zenoh_port, observer_cfg)
     stop = threading.Event()
     killed: dict[str, float] = {}
 
