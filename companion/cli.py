@@ -231,6 +231,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
     )
 
 
+def cmd_reliability(args: argparse.Namespace) -> int:
+    from companion import reliability
+
+    _mission(args.mission)
+    autopilots = tuple(a.strip() for a in args.autopilots.split(",") if a.strip())
+    docs = Path(args.docs) if args.docs else None
+    return reliability.run(args.mission, Path(args.out), docs, autopilots, args.planner, args.jobs)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from companion.planning.planners import PLANNERS
 
@@ -371,6 +380,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="Zenoh with authentication and access control from DIR's configs (e.g. deploy/zenoh)",
     )
     t.set_defaults(func=cmd_sitl)
+
+    r = sub.add_parser("reliability", help="fly every fault on every autopilot; write the table of what happened")
+    r.add_argument("mission")
+    r.add_argument("--out", default="runs/reliability")
+    r.add_argument("--docs", default=None, help="also write the Markdown table here (e.g. docs/reliability.md)")
+    r.add_argument("--autopilots", default="builtin,px4,ardupilot")
+    r.add_argument("--planner", default="cfc-sca-fast", choices=PLANNERS)
+    r.add_argument("--jobs", type=int, default=2, help="flights side by side")
+    r.set_defaults(func=cmd_reliability)
 
     e = sub.add_parser("eval", help="planners × node powers × seeds in-process on a virtual clock")
     e.add_argument("mission")
