@@ -86,3 +86,22 @@ def test_bench_reports_cold_and_warm() -> None:
     assert all(math.isfinite(result["warm_ms"][k]) and result["warm_ms"][k] > 0 for k in ("p50", "p95", "max"))
     assert result["K"] < result["paper_K"] and result["cold_s"] > 0
     assert sum(result["warm_status"].values()) == 3
+
+
+def test_bad_fault_key_or_journal_is_one_line(tmp_path: Path) -> None:
+    mission = str(MISSIONS / "reference.toml")
+    r = corridor("sitl", mission, "--out", str(tmp_path / "a"), "--fault", "mavlink-outage@soon")
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "mavlink-outage@soon" in r.stderr
+    key = tmp_path / "key"
+    key.write_bytes(bytes(32))
+    key.chmod(0o644)
+    r = corridor("sitl", mission, "--out", str(tmp_path / "b"), "--signing-key", str(key))
+    assert r.returncode == 2 and "readable by others" in r.stderr and str(key) in r.stderr
+    r = corridor("companion", mission, "--out", str(tmp_path / "c"), "--resume", "--link-wait-s", "1")
+    assert r.returncode == 2 and "no journal" in r.stderr and r.stderr.strip().count("\n") == 0
+    for name in ("a", "b"):
+        assert not (tmp_path / name / "summary.json").exists()  # refused before anything started
+    mission_file = tmp_path / "m.toml"
+    mission_file.write_text((MISSIONS / "reference.toml").read_text() + '\n[autopilot]\nlink_loss = "drop"\n')
+    r = corridor("plan", str(mission_file))
+    assert r.returncode == 2 and "link_loss" in r.stderr and "m.toml" in r.stderr
