@@ -21,6 +21,7 @@ import logging
 import selectors
 import socket
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -263,10 +264,17 @@ class Injection:
     spec: FaultSpec
     started_s: float | None = None
     ended_s: float | None = None
+    started_wall_s: float | None = None
     notes: list[str] = field(default_factory=list)
 
     def to_json(self) -> dict:
-        return {**self.spec.to_json(), "started_s": self.started_s, "ended_s": self.ended_s, "notes": self.notes}
+        return {
+            **self.spec.to_json(),
+            "started_s": self.started_s,
+            "ended_s": self.ended_s,
+            "started_wall_s": self.started_wall_s,
+            "notes": self.notes,
+        }
 
 
 class FaultSchedule:
@@ -285,7 +293,7 @@ class FaultSchedule:
         for inj in self.injections:
             start, end = self.actions.get(inj.spec.kind, (None, None))
             if inj.started_s is None and mission_time_s >= inj.spec.start_s:
-                inj.started_s = mission_time_s
+                inj.started_s, inj.started_wall_s = mission_time_s, time.time()
                 log.warning("fault %s starts at mission time %.1f s", inj.spec.text, mission_time_s)
                 if start is not None:
                     note = start(inj.spec)

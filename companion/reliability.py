@@ -104,9 +104,11 @@ def what_happened(run_dir: Path, summary: dict) -> str:
         stalled = stalls[0]["stalled_s"] if stalls else 0.0
         return f"a solve blocked {stalled:.1f} s; {r['replans_late']} late plan re-anchored, stream unbroken"
     if kind is FaultKind.COMPANION_KILL:
+        gap = r.get("setpoint_gap_s")
         return (
             f"SIGKILL, restarted after {f['duration_s']:g} s; autopilot in {modes}; attached in the air: "
             f"{'yes' if r.get('attached_in_air') else 'no'}, journal {r['journal'].get('resumed_records')} records"
+            + (f"; no setpoint for {gap:.1f} s (restart and start-up)" if gap is not None else "")
         )
     outliers = (r.get("rejected_by_kind") or {}).get("outlier", 0)
     return f"{r.get('reports_corrupted')} reports 40 m off; {outliers} dropped as outliers"

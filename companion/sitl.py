@@ -365,6 +365,9 @@ def _fault_report(schedule: FaultSchedule, relays: dict[FaultKind, Relay], compa
             c = relay.counters
             row["relay"] = {"forwarded": c.forwarded, "dropped": c.dropped, "connections_cut": c.cut}
         row["response"] = {k: companion.get(k) for k in RESPONSE_KEYS[inj.spec.kind]}
+        if inj.spec.kind is FaultKind.COMPANION_KILL and inj.started_wall_s and companion.get("first_setpoint_wall_s"):
+            # what the autopilot saw: no setpoint from the kill until the restarted companion's first
+            row["response"]["setpoint_gap_s"] = companion["first_setpoint_wall_s"] - inj.started_wall_s
         if inj.spec.kind is FaultKind.REPORT_NOISE:
             row["response"]["reports_corrupted"] = summary.get("world", {}).get("reports_corrupted")
         row["completed"] = bool(summary["completed"])

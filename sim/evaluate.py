@@ -131,18 +131,21 @@ def fly(
     rule: DeterministicLatency | None = None,
     vehicle: VehicleParams | None = None,
     wrap_planner: Callable[[Planner], Planner] | None = None,
+    wrap_link: Callable[[InProcessVehicle], Any] | None = None,
 ) -> Run:
     """Fly one mission with one planner and one seed on the virtual clock.
 
     ``latency`` and ``rule``: when plans reach the loop (see
     :class:`~companion.flight.executor.VirtualExecutor`). ``vehicle`` changes the
-    simulated airframe (e.g. a wind); ``wrap_planner`` wraps the planner (fault
-    injection in tests).
+    simulated airframe (e.g. a wind); ``wrap_planner`` wraps the planner and
+    ``wrap_link`` the vehicle link (fault injection in tests).
     """
     wall0 = time.perf_counter()
     mission = replace(mission, seed=int(seed))
     ap = Autopilot(mission, vehicle or VehicleParams())
-    link = InProcessVehicle(ap)
+    link: Any = InProcessVehicle(ap)
+    if wrap_link is not None:
+        link = wrap_link(link)
     planner = make_planner(planner_name, mission)
     if wrap_planner is not None:
         planner = wrap_planner(planner)

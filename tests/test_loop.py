@@ -113,3 +113,61 @@ def test_a_headwind_is_corrected_by_replanning_from_the_measured_state() -> None
     assert calm["replans_from_measured"] == 0
     assert calm["setpoint_max_jump_m"] < 0.5  # every adopted plan joins the stream where it is
     assert s["setpoint_max_jump_m"] > calm["setpoint_max_jump_m"]  # the windy flight's setpoints moved to the vehicle
+
+
+class Outage:
+    """The in-process link with nothing through, either way, for ``duration_s`` once the vehicle passes ``x_m``."""
+
+    def __init__(self, inner, x_m: float = 300.0, duration_s: float = 5.0) -> None:
+        self.inner, self.x_m, self.duration_s = inner, x_m, duration_s
+        self.start_s: float | None = None
+        self.dropped = 0
+        self.modes: set[str] = set()
+        self._now = 0.0
+
+    def __getattr__(self, name: str):  # url, telemetry, acks, connected
+        return getattr(self.inner, name)
+
+    def _down(self) -> bool:
+        return self.start_s is not None and self.start_s <= self._now < self.start_s + self.duration_s
+
+    def poll(self, now_s: float) -> None:
+        self._now = now_s
+        if self.start_s is None and self.inner.ap.state.position_m[0] > self.x_m:
+            self.start_s = now_s
+        if self._down():
+            self.modes.add(self.inner.ap.mode.name)  # what the autopilot does meanwhile (the test sees it)
+            return
+        self.inner.poll(now_s)
+
+    def _send(self, name: str):
+        def send(*args, **kwargs):
+            if self._down():
+                self.dropped += 1
+                return None
+            return getattr(self.inner, name)(*args, **kwargs)
+
+        return send
+
+    def __getattribute__(self, name: str):
+        if name in ("setpoint", "heartbeat", "arm", "takeoff", "offboard", "hold", "land"):
+            return object.__getattribute__(self, "_send")(name)
+        return object.__getattribute__(self, name)
+
+
+def test_a_link_outage_is_waited_out_and_recovered_from() -> None:
+    mission = reference()
+    outages: list[Outage] = []
+
+    def wrap(link):
+        outages.append(Outage(link))
+        return outages[0]
+
+    run = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC, wrap_link=wrap)
+    s, (outage,) = run.summary, outages
+    assert_clean_completion(s)
+    # the stream ran on for the second it took to notice (30 setpoints), then stopped: not 150 into the void
+    assert outage.start_s is not None and 25 <= outage.dropped <= 45
+    assert "HOLD" in outage.modes  # the autopilot's failsafe held the vehicle while the loop waited
+    assert s["link_losses"] == 1 and s["recoveries"] >= 1
+    assert s["setpoint_max_jump_m"] < 0.5  # no setpoint pulled the vehicle toward where the plan had gone

@@ -790,6 +790,7 @@ class FlightLoop:
             "first_plan_s": s.first_plan_s,
             "setpoint_rate_hz": rate,
             "setpoint_max_gap_ms": float(gaps.max() * 1e3) if gaps.size else None,
+            "first_setpoint_wall_s": float(times[0]) if times.size else None,
             "setpoint_max_jump_m": s.setpoint_max_jump_m,
             "recoveries": s.recoveries,
             "stale_plans": s.stale_plans,
