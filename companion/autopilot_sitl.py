@@ -93,7 +93,7 @@ def start_px4(
     if not (src / "bin" / "px4").exists():
         raise SitlUnavailable(f"PX4 SITL not found in {src} (set CORRIDOR_AUTOPILOTS)")
     if not 0 <= instance <= 9:
-        raise ValueError("PX4 instances 0–9 have distinct ports")
+        raise SitlUnavailable(f"PX4 instance {instance}: instances 0–9 have distinct ports")
     workdir.mkdir(parents=True, exist_ok=True)
     bindir = workdir / "bin"
     bindir.mkdir(exist_ok=True)

@@ -237,7 +237,9 @@ def cmd_reliability(args: argparse.Namespace) -> int:
     _mission(args.mission)
     autopilots = tuple(a.strip() for a in args.autopilots.split(",") if a.strip())
     docs = Path(args.docs) if args.docs else None
-    return reliability.run(args.mission, Path(args.out), docs, autopilots, args.planner, args.jobs)
+    return reliability.run(
+        args.mission, Path(args.out), docs, autopilots, args.planner, args.jobs, fly_runs=not args.from_runs
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -388,6 +390,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--autopilots", default="builtin,px4,ardupilot")
     r.add_argument("--planner", default="cfc-sca-fast", choices=PLANNERS)
     r.add_argument("--jobs", type=int, default=2, help="flights side by side")
+    r.add_argument("--from-runs", action="store_true", help="fly nothing: the table from the runs already in --out")
     r.set_defaults(func=cmd_reliability)
 
     e = sub.add_parser("eval", help="planners × node powers × seeds in-process on a virtual clock")

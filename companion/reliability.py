@@ -31,7 +31,8 @@ BUILTIN_FAULTS = (
 )
 #: On the real autopilots: the faults whose handling depends on the autopilot's own failsafe.
 REAL_FAULTS = ("mavlink-outage@20s:5s", "companion-kill@25s")
-FIRST_INSTANCE = 20  # SITL instances of this command (the tests use lower ones)
+#: SITL instances of this command, per autopilot (PX4 has ten: the tests use 1–3 and 5–7)
+INSTANCES = (4, 8, 9)
 
 
 @dataclass(frozen=True)
@@ -46,11 +47,11 @@ class Case:
 
 
 def cases(autopilots: tuple[str, ...]) -> list[Case]:
-    out, instance = [], FIRST_INSTANCE
+    out = []
     for ap in autopilots:
-        for spec in (None, *(BUILTIN_FAULTS if ap == "builtin" else REAL_FAULTS)):
-            out.append(Case(ap, FaultSpec.parse(spec) if spec else None, instance))
-            instance += 1
+        specs = (None, *(BUILTIN_FAULTS if ap == "builtin" else REAL_FAULTS))
+        for k, spec in enumerate(specs):
+            out.append(Case(ap, FaultSpec.parse(spec) if spec else None, INSTANCES[k % len(INSTANCES)]))
     return out
 
 
@@ -85,11 +86,12 @@ def what_happened(run_dir: Path, summary: dict) -> str:
     r, kind = f["response"], FaultKind(f["kind"])
     comp_path = run_dir / "companion.json"
     start = json.loads(comp_path.read_text()).get("mission_start_wall_s") if comp_path.exists() else None
-    modes = ", ".join(_modes(run_dir, start, f["start_s"] + 1.5, f["end_s"])) or "?"
+    modes = ", ".join(_modes(run_dir, start, f["start_s"] + 1.5, f["start_s"] + f["duration_s"])) or "?"
     if kind is FaultKind.MAVLINK_OUTAGE:
         lost = r["link_outages_s"][0] if r.get("link_outages_s") else 0.0
         return (
-            f"{f['relay']['dropped']} messages dropped; link lost for {lost:.1f} s; autopilot in {modes}; "
+            f"{f['relay']['dropped']} {f['relay'].get('unit', 'messages')} dropped; link lost for {lost:.1f} s; "
+            f"autopilot in {modes}; "
             f"{r['recoveries']} recoveries, replanned from the vehicle"
         )
     if kind is FaultKind.ZENOH_OUTAGE:
@@ -162,14 +164,26 @@ def report(runs: dict[Case, Path], command: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run(mission_path: str, out: Path, docs: Path | None, autopilots: tuple[str, ...], planner: str, jobs: int) -> int:
+def run(
+    mission_path: str,
+    out: Path,
+    docs: Path | None,
+    autopilots: tuple[str, ...],
+    planner: str,
+    jobs: int,
+    fly_runs: bool = True,
+) -> int:
+    """Fly the cases (unless ``fly_runs`` is False: the table from the runs already in ``out``) and write it."""
     usable = tuple(a for a in autopilots if a == "builtin" or autopilot_sitl.available(AutopilotKind(a)))
     for a in set(autopilots) - set(usable):
         print(f"corridor reliability: {a} SITL not found; skipped", flush=True)
     todo = cases(usable)
-    print(f"corridor reliability: {len(todo)} flights, {jobs} at a time, into {out}", flush=True)
-    with ThreadPoolExecutor(max_workers=jobs) as pool:
-        dirs = list(pool.map(lambda c: fly(c, mission_path, out, planner), todo))
+    if fly_runs:
+        print(f"corridor reliability: {len(todo)} flights, {jobs} at a time, into {out}", flush=True)
+        with ThreadPoolExecutor(max_workers=jobs) as pool:
+            dirs = list(pool.map(lambda c: fly(c, mission_path, out, planner), todo))
+    else:
+        dirs = [out / c.name for c in todo]
     runs = dict(zip(todo, dirs, strict=True))
     command = "corridor " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["reliability"] else "corridor reliability"
     text = report(runs, command)

@@ -363,7 +363,8 @@ def _fault_report(schedule: FaultSchedule, relays: dict[FaultKind, Relay], compa
         relay = relays.get(inj.spec.kind)
         if relay is not None:
             c = relay.counters
-            row["relay"] = {"forwarded": c.forwarded, "dropped": c.dropped, "connections_cut": c.cut}
+            unit = "datagrams" if isinstance(relay, UdpRelay) else "bytes"
+            row["relay"] = {"forwarded": c.forwarded, "dropped": c.dropped, "unit": unit, "connections_cut": c.cut}
         row["response"] = {k: companion.get(k) for k in RESPONSE_KEYS[inj.spec.kind]}
         if inj.spec.kind is FaultKind.COMPANION_KILL and inj.started_wall_s and companion.get("first_setpoint_wall_s"):
             # what the autopilot saw: no setpoint from the kill until the restarted companion's first
