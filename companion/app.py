@@ -27,6 +27,7 @@ from companion.model.signing import SigningKey
 from companion.planning.corridor import boundary_at_altitude
 from companion.planning.faulty import PLANNER_FAULTS, FaultyPlanner
 from companion.planning.planners import make_planner
+from companion.planning.prediction import propagate
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +56,7 @@ class Sink:
         self._altitude = math.nan
         self._mode: tuple[int, bool] | None = None
         self._rejected_logged = 0
+        self.track_sigma_peak_m = 0.0  # the largest 1σ of any track's prediction in flight
         self._statustexts_seen = 0
 
     def _time(self, now: float) -> None:
@@ -100,6 +102,12 @@ class Sink:
             self.rec.points(f"world/reports/{key}", position, color, radius=4.0)
         for key, track in self.ingest.tracks.items():
             self.rec.points(f"world/tracks/{key}", track.position_m, (255, 255, 255), radius=2.0)
+            # the prediction's horizontal 1σ now (m): it grows while no report comes (an outage)
+            cov = propagate(track, time.time(), self.ingest.tracker).covariance[:2, :2]
+            sigma_m = float(np.sqrt(np.linalg.eigvalsh(cov).max()))
+            self.rec.scalar(f"track_sigma_m/{key}", sigma_m)
+            if loop.stats.mission_start_s is not None:
+                self.track_sigma_peak_m = max(self.track_sigma_peak_m, sigma_m)
         rejected = self.ingest.counters.rejected_total
         self.rec.scalar("rejected_reports", rejected)
         if rejected > self._rejected_logged:
@@ -282,6 +290,7 @@ def run(
             "journal": {"file": str(journal_path), "records_written": writer.written}
             | ({"resumed_records": resumed.records, "resumed_skipped": resumed.skipped} if resumed else {}),
             "injected_faults": faulty.injected if faulty is not None else [],
+            "track_sigma_peak_m": sink.track_sigma_peak_m,
             "mavlink_signing": signing_key is not None,
             "unsigned_rejected": link.unsigned_rejected,
         }

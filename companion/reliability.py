@@ -97,7 +97,7 @@ def what_happened(run_dir: Path, summary: dict) -> str:
     if kind is FaultKind.ZENOH_OUTAGE:
         return (
             f"{f['relay']['connections_cut']} connection cut; no sample for {r['report_max_gap_s']:.1f} s, "
-            f"flew on the predictions"
+            f"flew on the predictions (their 1σ grew to {r.get('track_sigma_peak_m') or 0:.1f} m)"
         )
     if kind is FaultKind.PLANNER_ERROR:
         return f"{r['planner_errors']} solves raised; each dropped, the current plan flown on"

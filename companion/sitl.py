@@ -124,7 +124,13 @@ class _Progress:
 #: The companion's summary fields that say how it met each kind of fault.
 RESPONSE_KEYS = {
     FaultKind.MAVLINK_OUTAGE: ("link_losses", "link_outages_s", "recoveries", "setpoint_max_gap_ms"),
-    FaultKind.ZENOH_OUTAGE: ("report_max_gap_s", "accepted_reports", "rejected_by_kind", "replans"),
+    FaultKind.ZENOH_OUTAGE: (
+        "report_max_gap_s",
+        "track_sigma_peak_m",
+        "accepted_reports",
+        "rejected_by_kind",
+        "replans",
+    ),
     FaultKind.PLANNER_ERROR: ("planner_errors", "replans_rejected", "injected_faults"),
     FaultKind.PLANNER_STALL: ("replans_late", "replans_reanchored", "stale_plans", "injected_faults"),
     FaultKind.COMPANION_KILL: ("resumed", "attached_in_air", "journal", "recoveries"),
