@@ -89,6 +89,7 @@ def start_px4(
     mission: Mission, workdir: Path, instance: int = 0, params: dict[str, str] | None = None
 ) -> AutopilotProcess:
     """Start PX4 SIH instance ``instance``; ``params`` are set at boot (PX4_PARAM_<NAME>)."""
+    workdir = workdir.resolve()  # PX4 runs in it: a relative path would not survive the chdir
     src = autopilots_dir() / PX4_DIR
     if not (src / "bin" / "px4").exists():
         raise SitlUnavailable(f"PX4 SITL not found in {src} (set CORRIDOR_AUTOPILOTS)")
@@ -141,6 +142,7 @@ def start_ardupilot(
     mission: Mission, workdir: Path, instance: int = 0, params: dict[str, float] | None = None
 ) -> AutopilotProcess:
     """Start ArduCopter SITL instance ``instance`` (a fresh EEPROM); ``params`` go into an extra defaults file."""
+    workdir = workdir.resolve()
     src = autopilots_dir() / ARDUPILOT_DIR
     if not (src / "arducopter").exists():
         raise SitlUnavailable(f"ArduCopter SITL not found in {src} (set CORRIDOR_AUTOPILOTS)")

@@ -116,7 +116,7 @@ def what_happened(run_dir: Path, summary: dict) -> str:
     return f"{r.get('reports_corrupted')} reports 40 m off; {outliers} dropped as outliers"
 
 
-def report(runs: dict[Case, Path], command: str) -> str:
+def report(runs: dict[Case, Path], command: str, flown_by: str | None = None) -> str:
     """docs/reliability.md from the runs' files."""
     summaries = {
         c: json.loads((d / "summary.json").read_text()) for c, d in runs.items() if (d / "summary.json").exists()
@@ -129,6 +129,7 @@ def report(runs: dict[Case, Path], command: str) -> str:
         "",
         f"    {command}",
         "",
+        *([f"from the runs flown by `{flown_by}`.", ""] if flown_by else []),
         "Each row is one `corridor sitl` flight of the reference mission with one fault injected where it happens "
         "(a lossy relay between the processes, SIGKILL, the simulated sensor, a planner wrapper), checked on the "
         "autopilot's own position log. *Time* is the mission time, *Δ* against the fault-free run on the same "
@@ -186,7 +187,8 @@ def run(
         dirs = [out / c.name for c in todo]
     runs = dict(zip(todo, dirs, strict=True))
     command = "corridor " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["reliability"] else "corridor reliability"
-    text = report(runs, command)
+    flown_by = None if fly_runs else f"corridor reliability {mission_path} --out {out}"
+    text = report(runs, command, flown_by)
     (out / "reliability.md").write_text(text)
     if docs is not None:
         docs.parent.mkdir(parents=True, exist_ok=True)
