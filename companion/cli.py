@@ -238,7 +238,14 @@ def cmd_reliability(args: argparse.Namespace) -> int:
     autopilots = tuple(a.strip() for a in args.autopilots.split(",") if a.strip())
     docs = Path(args.docs) if args.docs else None
     return reliability.run(
-        args.mission, Path(args.out), docs, autopilots, args.planner, args.jobs, fly_runs=not args.from_runs
+        args.mission,
+        Path(args.out),
+        docs,
+        autopilots,
+        args.planner,
+        args.jobs,
+        fly_runs=not args.from_runs,
+        only=tuple(k.strip() for k in args.only.split(",") if k.strip()) if args.only else (),
     )
 
 
@@ -391,6 +398,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--planner", default="cfc-sca-fast", choices=PLANNERS)
     r.add_argument("--jobs", type=int, default=2, help="flights side by side")
     r.add_argument("--from-runs", action="store_true", help="fly nothing: the table from the runs already in --out")
+    r.add_argument("--only", default=None, metavar="KINDS", help="fly just these fault kinds (comma-separated) again")
     r.set_defaults(func=cmd_reliability)
 
     e = sub.add_parser("eval", help="planners × node powers × seeds in-process on a virtual clock")

@@ -173,21 +173,25 @@ def run(
     planner: str,
     jobs: int,
     fly_runs: bool = True,
+    only: tuple[str, ...] = (),
 ) -> int:
-    """Fly the cases (unless ``fly_runs`` is False: the table from the runs already in ``out``) and write it."""
+    """Fly the cases (unless ``fly_runs`` is False: the table from the runs already in ``out``) and write it.
+
+    ``only``: fly just these fault kinds (and no baseline), re-using the other runs in ``out`` for the table.
+    """
     usable = tuple(a for a in autopilots if a == "builtin" or autopilot_sitl.available(AutopilotKind(a)))
     for a in set(autopilots) - set(usable):
         print(f"corridor reliability: {a} SITL not found; skipped", flush=True)
     todo = cases(usable)
+    dirs = [out / c.name for c in todo]
     if fly_runs:
-        print(f"corridor reliability: {len(todo)} flights, {jobs} at a time, into {out}", flush=True)
+        chosen = [c for c in todo if not only or (c.fault is not None and c.fault.kind.value in only)]
+        print(f"corridor reliability: {len(chosen)} flights, {jobs} at a time, into {out}", flush=True)
         with ThreadPoolExecutor(max_workers=jobs) as pool:
-            dirs = list(pool.map(lambda c: fly(c, mission_path, out, planner), todo))
-    else:
-        dirs = [out / c.name for c in todo]
+            list(pool.map(lambda c: fly(c, mission_path, out, planner), chosen))
     runs = dict(zip(todo, dirs, strict=True))
     command = "corridor " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["reliability"] else "corridor reliability"
-    flown_by = None if fly_runs else f"corridor reliability {mission_path} --out {out}"
+    flown_by = None if fly_runs and not only else f"corridor reliability {mission_path} --out {out}"
     text = report(runs, command, flown_by)
     (out / "reliability.md").write_text(text)
     if docs is not None:

@@ -597,7 +597,9 @@ class FlightLoop:
         the air the autopilot's failsafe (``autopilot.link_loss``) flies while the loop waits up to
         ``link_loss_timeout_s`` for the link, then recovers from wherever the vehicle is."""
         resumed = now - self._resumed_s <= self.cfg.link_timeout_s  # after a stall: the backlog is still coming in
-        if self.link.connected(now, self.cfg.link_timeout_s) or resumed or self.phase is Phase.DONE:
+        # positions arriving are the link too: after an outage they come before the next (1 Hz) heartbeat
+        hearing = now - self.link.telemetry.position_stamp_s <= self.cfg.blind_after_s
+        if self.link.connected(now, self.cfg.link_timeout_s) or hearing or resumed or self.phase is Phase.DONE:
             if self._link_lost_s is not None:
                 self._link_back(now)
             return False
