@@ -88,12 +88,12 @@ def test_companion_killed_and_restarted_carries_on(tmp_path: Path) -> None:
     rows = truth_rows(out)
     armed = np.array([r["armed"] for r in rows])
     assert np.count_nonzero(np.diff(armed.astype(int)) == 1) <= 1  # armed once: no re-arm, no second take-off
-    start = json.loads((out / "companion.json").read_text())["mission_start_wall_s"]
-    z = np.array([r["position_m"][2] for r in rows if start <= r["wall_s"]])
+    companion = json.loads((out / "companion.json").read_text())
+    start, done = companion["mission_start_wall_s"], companion["completed_wall_s"]
+    z = np.array([r["position_m"][2] for r in rows if start <= r["wall_s"] <= done])
     assert z.min() > 10.0  # stayed in the air from the mission's start to its end
     assert "HOLD" in modes_between(out, summary, 26.5, 27.0)  # the autopilot held without its companion
     # nothing collected twice: the restarted companion's count is the radio's
-    companion = json.loads((out / "companion.json").read_text())
     assert companion["bits_received"]["n1"] == pytest.approx(min(rows[-1]["bits"][0], 200e3), rel=0.02)
 
 

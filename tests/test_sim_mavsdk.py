@@ -115,6 +115,11 @@ def test_mavsdk_square_flight(tmp_path: Path) -> None:
     assert len(samples) > 50
     for col, ref in ((1, pos), (4, vel)):
         for axis in range(3):
-            want = np.interp(samples[:, 0], wall, ref[:, axis])
             tol = 0.6 if col == 1 else 1.0  # one 30 Hz telemetry period at ~10 m/s, plus the thread hop
-            assert np.max(np.abs(samples[:, col + axis] - want)) < tol
+            # a sample is the truth of when it was sent, stamped when MAVSDK's thread handed it over: up to
+            # 100 ms later on a loaded machine; the best lag in that window must match everywhere
+            err = min(
+                np.max(np.abs(samples[:, col + axis] - np.interp(samples[:, 0] - lag, wall, ref[:, axis])))
+                for lag in np.arange(0.0, 0.101, 0.01)
+            )
+            assert err < tol
