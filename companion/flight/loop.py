@@ -621,7 +621,6 @@ class FlightLoop:
         elif now - self._link_lost_s > policy.link_loss_timeout_s:
             log.error("the link did not come back within %.0f s", policy.link_loss_timeout_s)
             self._finish(ExitReason.LINK_LOST, now)
-            return True
         return True
 
     def _link_back(self, now: float) -> None:
