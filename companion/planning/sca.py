@@ -205,46 +205,63 @@ class ConvexSubproblem:
         return ca.Function("point", [w, v, ref, nodes, jams, ratio, noise, mask, half, elastic], outs)
 
     def _build(self) -> None:
-        cfg, n, nn, nj, nm = self.config, self.n, self.n_nodes, self.n_jam, self.n_obs
+        """The subproblem as one SX NLP, variables and constraints stage by stage.
+
+        Built directly in SX (no Opti/MX graph to expand): a tenth of the time.
+        Per stage the order fatrop's structure detection wants: the variables
+        x_k then u_k; the gap-closing constraint x_{k+1} − F(x_k, u_k) = 0
+        first, then the stage's path constraints.
+        """
+        cfg, n, nn, nj, nm, p_ = self.config, self.n, self.n_nodes, self.n_jam, self.n_obs, self.p
         u = self.mission.uav
         point = self._point_function()
-        opti = ca.Opti()
-        nx = 9 + 2 * nn
+        nx, nu = 9 + 2 * nn, 3 + nn + self.points_per_interval
         ppi = self.points_per_interval
-        X, U = [], []  # declared interleaved, stage by stage, for fatrop's structure detection
-        for k in range(n + 1):
-            X.append(opti.variable(nx))
-            if k < n:
-                U.append(opti.variable(3 + nn + ppi))  # jerk, collected, elastic per point
-        mids = cfg.midpoints
-        par = {
-            "ref": opti.parameter(3, self.p),
-            "nodes": opti.parameter(3 * nn, self.p),
-            "jams": opti.parameter(3 * nj, self.p),
-            "ratio": opti.parameter(nn * nj),
-            "noise": opti.parameter(nn),
-            "mask": opti.parameter(nn, self.p),
-            "wmask": opti.parameter(nn, self.p),
-            "half": opti.parameter(4 * nm, self.p),
-            "lo": opti.parameter(3, n + 1),
-            "hi": opti.parameter(3, n + 1),
-            "sigma": opti.parameter(1, n),
-            "start": opti.parameter(9),
-            "end": opti.parameter(3),
-            "q": opti.parameter(nn),
+        self.nx, self.nu = nx, nu
+        X = [ca.SX.sym(f"x{k}", nx) for k in range(n + 1)]
+        U = [ca.SX.sym(f"u{k}", nu) for k in range(n)]
+        shapes = {
+            "ref": (3, p_),
+            "nodes": (3 * nn, p_),
+            "jams": (3 * nj, p_),
+            "ratio": (nn * nj, 1),
+            "noise": (nn, 1),
+            "mask": (nn, p_),
+            "wmask": (nn, p_),
+            "half": (4 * nm, p_),
+            "sigma": (1, n),
+            "start": (9, 1),
+            "end": (3, 1),
+            "q": (nn, 1),
         }
-        self._par = par
+        par = {k: ca.SX.sym(k, *s) for k, s in shapes.items()}
+        self._par_shapes = shapes
         a_mat, b_vec = transition(self.h_s)
         A = ca.DM(np.kron(a_mat, np.eye(3)))
         B = ca.DM(np.kron(b_vec[:, None], np.eye(3)))
         vmax2 = (u.max_speed_m_s - cfg.speed_margin_m_s) ** 2
         (x0, y0), (x1, y1) = u.geofence_m
         zlo, zhi = u.min_alt_m + cfg.altitude_margin_m, u.max_alt_m - cfg.altitude_margin_m
+        box_lo, box_hi = [x0, y0, zlo], [x1, y1, zhi]
         tau = 0.5 * self.h_s
         h = self.h_s
-        obj = 0
+        g: list[ca.SX] = []
+        lbg: list[float] = []
+        ubg: list[float] = []
+        equality: list[bool] = []
+        obj = ca.SX(0)
+        inf = math.inf
 
-        def rows(c: int, w: ca.MX, v: ca.MX, e: ca.MX | float) -> ca.MX:
+        def con(expr: ca.SX, lo: float | list[float], hi: float | list[float], eq: bool = False) -> None:
+            size = expr.numel()
+            if size == 0:
+                return
+            g.append(expr)
+            lbg.extend(lo if isinstance(lo, list) else [lo] * size)
+            ubg.extend(hi if isinstance(hi, list) else [hi] * size)
+            equality.extend([eq] * size)
+
+        def rows(c: int, w: ca.SX, v: ca.SX, e: ca.SX | float) -> ca.SX:
             """Constraints of check point c; returns its masked rate bounds (nn,)."""
             nonlocal obj
             spd, obs, prox, rate, r_lb = point(
@@ -259,25 +276,21 @@ class ConvexSubproblem:
                 par["half"][:, c],
                 e,
             )
-            opti.subject_to(spd <= vmax2)
-            if nm:
-                opti.subject_to(obs >= 0)
-            if nn:
-                opti.subject_to(rate >= 0)
+            con(spd, -inf, vmax2)
+            con(obs, 0.0, inf)
+            con(rate, 0.0, inf)
             obj = obj + cfg.proximal_weight * prox
             return r_lb
 
         for k in range(n + 1):
-            # fatrop's auto-detection wants, per stage: the gap-closing constraint
-            # x_{k+1} = F(x_k, u_k) first, then the stage's path constraints.
             x = X[k]
             p, v, a = x[0:3], x[3:6], x[6:9]
             dsum, slack = x[9 : 9 + nn], x[9 + nn : 9 + 2 * nn]
             if k < n:
                 jerk, collect, elastic = U[k][0:3], U[k][3 : 3 + nn], U[k][3 + nn :]
                 sig = par["sigma"][0, k]
-                nxt_pva = x[0:9] + sig * (A @ x[0:9] + B @ jerk - x[0:9])
-                opti.subject_to(X[k + 1] == ca.vertcat(nxt_pva, dsum + collect, slack))
+                nxt_pva = x[0:9] + sig * (ca.mtimes(A, x[0:9]) + ca.mtimes(B, jerk) - x[0:9])
+                con(X[k + 1] - ca.vertcat(nxt_pva, dsum + collect, slack), 0.0, 0.0, True)
                 obj = (
                     obj
                     + (
@@ -287,61 +300,66 @@ class ConvexSubproblem:
                     )
                     * h
                 )
-            booked = ca.MX.zeros(nn, 1)  # data of this boundary point and the next midpoint
+            booked = ca.SX.zeros(nn, 1)  # data of this boundary point and the next midpoint
             if k == 0:
-                opti.subject_to(x[0:9] == par["start"])
+                con(x[0:9] - par["start"], 0.0, 0.0, True)
                 if nn:
-                    opti.subject_to(dsum == 0)
-                    opti.subject_to(slack >= 0)
+                    con(dsum, 0.0, 0.0, True)
+                    con(slack, 0.0, inf)
             else:
                 c_end = (k - 1) * ppi + ppi - 1
-                opti.subject_to(ca.sumsqr(a) <= u.max_accel_m_s2**2)
-                opti.subject_to(opti.bounded(par["lo"][:, k], p, par["hi"][:, k]))
+                con(ca.sumsqr(a), -inf, u.max_accel_m_s2**2)
+                con(p, box_lo, box_hi)
                 r_lb = rows(c_end, p, v, elastic[ppi - 1] if k < n else 0.0)
                 if nn:
                     booked = par["wmask"][:, c_end] * r_lb
             if k < n:
-                if mids:
+                if cfg.midpoints:
                     c_mid = k * ppi
                     wm = p + v * tau + a * tau**2 / 2 + jerk * tau**3 / 6
                     vm = v + a * tau + jerk * tau**2 / 2
-                    opti.subject_to(opti.bounded(ca.DM([x0, y0, zlo]), wm, ca.DM([x1, y1, zhi])))
+                    con(wm, box_lo, box_hi)
                     r_mid = rows(c_mid, wm, vm, elastic[0])
                     if nn:
                         booked = booked + par["wmask"][:, c_mid] * r_mid
                 if nn:
-                    opti.subject_to(collect <= booked)
-                    opti.subject_to(collect >= -1.0)
-                opti.subject_to(elastic >= 0)
+                    con(booked - collect, 0.0, inf)
+                    con(collect, -1.0, inf)
+                con(elastic, 0.0, inf)
                 obj = obj + cfg.elastic_weight * ca.sum1(elastic)
             else:
-                opti.subject_to(x[0:3] == par["end"])
-                opti.subject_to(x[3:9] == 0)
+                con(x[0:3] - par["end"], 0.0, 0.0, True)
+                con(x[3:9], 0.0, 0.0, True)
                 if nn:
-                    opti.subject_to(dsum + booked + slack >= par["q"] * (1.0 + cfg.data_margin))
+                    con(dsum + booked + slack - par["q"] * (1.0 + cfg.data_margin), 0.0, inf)
                     obj = obj + cfg.slack_weight * ca.sum1(slack)
-        opti.minimize(obj)
-        self._opti = opti
-        self._X = ca.hcat(X)
-        self._U = ca.hcat(U)
-        self._par_names = list(par)
+        stages = [s for k in range(n) for s in (X[k], U[k])] + [X[n]]
+        self._nlp = {
+            "x": ca.vertcat(*stages),
+            "p": ca.vertcat(*[ca.vec(par[k]) for k in shapes]),
+            "f": obj,
+            "g": ca.vertcat(*g),
+        }
+        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
+        self._equality = equality
         self._functions: dict[str, ca.Function] = {}
         self.solvers = [name for name in ("fatrop", "ipopt") if ca.has_nlpsol(name)]
         forced = os.environ.get("CORRIDOR_SOLVER")
         if forced:
             self.solvers = [forced]
         self._function(self.solvers[0])
-        self.n_x = self._X.numel() + self._U.numel()
+        self.n_x = (n + 1) * nx + n * nu
 
     def _function(self, solver: str) -> ca.Function:
-        """The subproblem as one CasADi Function solved by ``solver`` (built once)."""
+        """The subproblem's NLP solver ``solver`` (built once)."""
         if solver not in self._functions:
             cfg = self.config
-            opts: dict = {"expand": True, "print_time": False}
+            opts: dict = {"print_time": False}
             if solver == "fatrop":
                 opts.update(
                     {
                         "structure_detection": "auto",
+                        "equality": self._equality,
                         "fatrop.print_level": 0,
                         "fatrop.max_iter": cfg.solver_max_iter,
                         "fatrop.tol": cfg.solver_tol,
@@ -357,13 +375,7 @@ class ConvexSubproblem:
                         "ipopt.mu_strategy": "adaptive",
                     }
                 )
-            self._opti.solver(solver, opts)
-            par = self._par
-            self._functions[solver] = self._opti.to_function(
-                f"sca_{solver}",
-                [par[k] for k in self._par_names] + [self._X, self._U],
-                [self._X, self._U, self._opti.f],
-            )
+            self._functions[solver] = ca.nlpsol(f"sca_{solver}", solver, self._nlp, opts)
         return self._functions[solver]
 
     # ------------------------------------------------------------------ solve
@@ -398,11 +410,6 @@ class ConvexSubproblem:
             half[4 * k + 1] = np.where(use_xy, nrm[:, 1], 0.0)
             half[4 * k + 2] = np.where(use_z, 1.0, 0.0)
             half[4 * k + 3] = np.where(use_xy, nrm @ c + ob.radius_m + safe, np.where(use_z, ob.height_m + safe, 0.0))
-        u = m.uav
-        (x0, y0), (x1, y1) = u.geofence_m
-        zm = cfg.altitude_margin_m
-        lo = np.tile(np.array([[x0], [y0], [u.min_alt_m + zm]]), (1, n + 1))
-        hi = np.tile(np.array([[x1], [y1], [u.max_alt_m - zm]]), (1, n + 1))
         sigma = (np.arange(n) < sp.active).astype(float)[None, :]
         return {
             "ref": ref.T,
@@ -413,8 +420,6 @@ class ConvexSubproblem:
             "mask": mask,
             "wmask": wmask,
             "half": half,
-            "lo": lo,
-            "hi": hi,
             "sigma": sigma,
             "start": np.concatenate([sp.start.position_m, sp.start.velocity_m_s, sp.start.acceleration_m_s2]),
             "end": sp.end_m,
@@ -427,16 +432,20 @@ class ConvexSubproblem:
         fatrop first; with ``robust``, IPOPT takes over where fatrop gives up.
         """
         pv = self._params(sp)
-        nxs = self._X.numel()
-        xg = x0[:nxs].reshape(self.n + 1, -1).T
-        ug = x0[nxs:].reshape(self.n, -1).T
+        n, nx, nu = self.n, self.nx, self.nu
+        nxs = (n + 1) * nx
+        xg, ug = x0[:nxs].reshape(n + 1, nx), x0[nxs:].reshape(n, nu)
+        w0 = np.concatenate([np.hstack([xg[:n], ug]).ravel(), xg[n]])
+        pvec = np.concatenate(
+            [np.asarray(pv[k], dtype=float).reshape(self._par_shapes[k]).ravel(order="F") for k in self._par_shapes]
+        )
         t0 = time.perf_counter()
-        args = [pv[k] for k in self._par_names] + [xg, ug]
         for solver in self.solvers if robust else self.solvers[:1]:
             fn = self._function(solver)
-            out = fn(*args)
+            out = fn(x0=w0, p=pvec, lbg=self._lbg, ubg=self._ubg)
             st = fn.stats()
-            ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(np.asarray(out[0]))))
+            w = np.asarray(out["x"]).ravel()
+            ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(w)))
             status = f"{solver}: {st.get('unified_return_status', st.get('return_status', 'unknown'))}"
             log.debug(
                 "subproblem %s in %d iterations, %.3f s", status, st.get("iter_count", 0), time.perf_counter() - t0
@@ -444,12 +453,14 @@ class ConvexSubproblem:
             if ok:
                 break
         dt = time.perf_counter() - t0
-        xs = np.asarray(out[0]).T  # (n+1, nx)
-        us = np.asarray(out[1]).T  # (n, 3 + nn + points per interval)
+        staged = w[: n * (nx + nu)].reshape(n, nx + nu)
+        xs = np.vstack([staged[:, :nx], w[n * (nx + nu) :][None, :]])  # (n+1, nx)
+        us = staged[:, nx:]  # (n, 3 + nn + points per interval)
         x = np.concatenate([xs.ravel(), us.ravel()])
         nn = self.n_nodes
         slack = xs[-1, 9 + nn : 9 + 2 * nn] if nn else np.zeros(0)
-        return SubSolution(ok, status, int(st.get("iter_count", 0)), dt, x, xs[:, :9], us[:, :3], slack, float(out[2]))
+        objective = float(out["f"])
+        return SubSolution(ok, status, int(st.get("iter_count", 0)), dt, x, xs[:, :9], us[:, :3], slack, objective)
 
     def guess(self, states: np.ndarray, jerks: np.ndarray) -> np.ndarray:
         """A raw variable vector from (n+1, 9) states and (n, 3) jerks."""
