@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.flight import plancache
 from companion.model.kinematics import Trajectory
 from companion.model.mission import Mission
 from companion.planning.plan import Plan, expected_bits
@@ -45,7 +46,7 @@ def run(mission: Mission, planner_name: str = "cfc-sca-fast", max_replans: int =
     planner = make_planner(planner_name, mission)
     req = PlanRequest.initial(mission, oracle=True)
     t0 = time.perf_counter()
-    build_s = planner.prepare(req) if hasattr(planner, "prepare") else 0.0
+    build_s = plancache.prepare(planner, req)
     plan = planner.plan(req)
     cold_total_s = time.perf_counter() - t0
     if hasattr(planner, "prepare_replans") and plan.usable:

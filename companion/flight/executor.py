@@ -24,6 +24,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
+from companion.flight import plancache
 from companion.planning.plan import Plan
 from companion.planning.planners import Planner
 from companion.planning.scene import PlanRequest
@@ -116,7 +117,7 @@ def _prepare(planner: Planner, req: PlanRequest | None) -> None:
     if req is None or not hasattr(planner, "prepare"):
         return
     try:
-        planner.prepare(req)
+        plancache.prepare(planner, req)
     except Exception:
         log.exception("planner %s failed to prepare; it will build on first use", getattr(planner, "name", "?"))
 

@@ -17,6 +17,7 @@ triple integrator cannot, so the limit is a true lower bound for its plans.
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 import logging
 from dataclasses import dataclass
@@ -33,6 +34,8 @@ INTERVALS = 50
 #: Obstacles whose inflated disc lies within this of the straight segment spawn two homotopies.
 NEAR_M = 60.0
 MAX_HOMOTOPIES = 8
+#: Bump when the problem below changes: cached limits of another formulation are not reused.
+FORMULATION = 1
 
 
 @dataclass(frozen=True)
@@ -157,14 +160,46 @@ def _solve(mission: Mission, start: np.ndarray, end: np.ndarray, guess_m: np.nda
     raise RuntimeError(status)
 
 
+#: Limits computed (or restored) in this process, by :func:`cache_key`.
+_LIMITS: dict[str, KinematicLimit] = {}
+
+
+def cache_key(mission: Mission, start_m: np.ndarray | None = None) -> str:
+    """A digest of everything the limit from ``start_m`` depends on (stable across processes)."""
+    start = np.asarray(mission.uav.start_m if start_m is None else start_m, dtype=float)
+    parts = (
+        mission.uav,
+        mission.planner.safe_distance_m,
+        mission.obstacles,
+        tuple(round(float(x), 9) for x in start),
+        INTERVALS,
+        NEAR_M,
+        MAX_HOMOTOPIES,
+        FORMULATION,
+    )
+    return hashlib.sha256(repr(parts).encode()).hexdigest()[:32]
+
+
 def kinematic_limit(mission: Mission, start_m: np.ndarray | None = None) -> KinematicLimit:
     """The fastest rest-to-rest flight from ``start_m`` (default the mission's) to end_m."""
     start = np.asarray(mission.uav.start_m if start_m is None else start_m, dtype=float)
-    return _cached(mission, tuple(float(x) for x in start))
+    key = cache_key(mission, start)
+    if key not in _LIMITS:
+        _LIMITS[key] = _compute(mission, tuple(float(x) for x in start))
+    return _LIMITS[key]
 
 
-@lru_cache(maxsize=64)
-def _cached(mission: Mission, start: tuple[float, float, float]) -> KinematicLimit:
+def known(key: str) -> KinematicLimit | None:
+    """The limit of :func:`cache_key` ``key`` if this process has it."""
+    return _LIMITS.get(key)
+
+
+def remember(key: str, limit: KinematicLimit) -> None:
+    """Adopt a limit computed elsewhere (e.g. restored from a disk cache) under its :func:`cache_key`."""
+    _LIMITS[key] = limit
+
+
+def _compute(mission: Mission, start: tuple[float, float, float]) -> KinematicLimit:
     u = mission.uav
     s, e = np.array(start), np.asarray(u.end_m, dtype=float)
     straight = rest_to_rest_time_s(float(np.linalg.norm(e - s)), u.max_speed_m_s, u.max_accel_m_s2)

@@ -121,12 +121,15 @@ class CfcScaPlanner:
         """Build the subproblem a cold plan from ``req`` needs; returns the seconds spent.
 
         The size is the initial path's K (the paper's), the upper end of the
-        minimum-time search. Building is pure computation but takes seconds, so
-        the companion does it before flight.
+        minimum-time search; from a start at rest also the kinematic limit, the
+        search's seed. Building is pure computation but takes seconds, so the
+        companion does it before flight.
         """
         t0 = time.perf_counter()
         path = self.initial(req)
         self.problem(self.coarse, intervals_for(path.slots * self.mission.planner.slot_s, self.mission, self.coarse))
+        if _at_rest(req) and not self.fixed_horizon:  # the seed of the search from a start at rest (seconds of IPOPT)
+            kinematic_limit(self.mission, req.start.position_m)
         return time.perf_counter() - t0
 
     def prepare_replans(self, plan: Plan) -> float:
@@ -291,15 +294,18 @@ class CfcScaPlanner:
         if best is None:
             assert last is not None
             return None, n_hi, last
-        return self._bisect(req, cfg, best, best_n, n_lo, best_n, stats)
+        return self._bisect(req, cfg, best, best_n, n_lo, stats)
 
     def _bisect(
-        self, req: PlanRequest, cfg: ScaConfig, best: _Attempt, hi: int, lo: int, size: int, stats: dict
+        self, req: PlanRequest, cfg: ScaConfig, best: _Attempt, hi: int, lo: int, stats: dict
     ) -> tuple[_Attempt, int, _Attempt]:
-        """Smallest feasible number of intervals in (lo, hi], each probe re-timing the best plan so far."""
+        """Smallest feasible number of intervals in (lo, hi], each probe re-timing the best plan so far.
+
+        Each probe solves the ladder size of its own horizon: no frozen intervals beyond a few (a
+        subproblem of the upper end's size would carry up to twice the intervals the probe uses)."""
         while hi - lo > 1:
             mid = (lo + hi) // 2
-            att = self._probe(req, cfg, mid, best.trajectory.position_m, size, cfg.max_iterations, True, False)
+            att = self._probe(req, cfg, mid, best.trajectory.position_m, mid, cfg.max_iterations, True, False)
             stats["iterations"] += att.iterations
             stats["probes"].append((mid * cfg.interval_slots, cfg.interval_slots, att.feasible))
             log.debug("probe %d: %s after %d iterations %s", mid, att.feasible, att.iterations, att.reason)
@@ -386,7 +392,7 @@ class CfcScaPlanner:
             best, best_n, last = (att if att.feasible else None), n_hi, att
         elif seeded is not None:  # the fastest path already collects the data: search below it only
             n_kin, att = seeded
-            best, best_n, last = self._bisect(req, cfg, att, n_kin, n_lo, n_kin, stats)
+            best, best_n, last = self._bisect(req, cfg, att, n_kin, n_lo, stats)
         else:
             best, best_n, last = self._search(req, cfg, path.position_m, n_hi, n_lo, stats)
             if self.initial is cfc_initial_path:
@@ -404,14 +410,14 @@ class CfcScaPlanner:
                     stats["iterations"] += att.iterations
                     stats["probes"].append((n_try * cfg.interval_slots, cfg.interval_slots, att.feasible))
                     if att.feasible:
-                        best, best_n, last = self._bisect(req, cfg, att, n_try, n_lo, n_try, stats)
+                        best, best_n, last = self._bisect(req, cfg, att, n_try, n_lo, stats)
         if best is None:
             why = infeasible_reasons(req, FEASIBILITY_HORIZON_S)  # evidence, when the mission cannot be done
             detail = "infeasible: " + "; ".join(why) if why else last.reason
             log.warning("%s: no feasible plan (%s)", self.name, detail)
             return self._result(req, last, SolveStatus.FAILED, t_start, stats, path.position_m, paper_slots, detail)
         if not self.fixed_horizon:
-            polish = self._probe(req, cfg, best_n, best.trajectory.position_m, n_hi, cfg.max_iterations, False)
+            polish = self._probe(req, cfg, best_n, best.trajectory.position_m, best_n, cfg.max_iterations, False)
             stats["iterations"] += polish.iterations
             if polish.feasible:
                 best = polish
