@@ -15,7 +15,7 @@ acceleration setpoint to the acceleration limit.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -66,7 +66,7 @@ class VehicleState:
         """(roll, pitch, yaw) of the body (FRD) in NED, from the thrust direction."""
         yaw_ned = yaw_enu_to_ned(self.yaw_rad)
         f = self.thrust_m_s2
-        norm = float(np.linalg.norm(f))
+        norm = _norm(f)
         if norm < 1e-6:
             return 0.0, 0.0, yaw_ned
         up_ned = np.array([f[1], f[0], -f[2]]) / norm  # thrust points along −z_body
@@ -84,6 +84,11 @@ class ThrustCommand:
     yaw_rad: float = 0.0
 
 
+def _norm(v: np.ndarray) -> float:
+    """Euclidean norm of a (3,) vector: what ``np.linalg.norm`` computes (√(v·v)), without its overhead."""
+    return math.sqrt(float(v.dot(v)))
+
+
 def limit_thrust(thrust_m_s2: np.ndarray, params: VehicleParams) -> np.ndarray:
     """The thrust vector within the tilt and thrust limits (keeps the vertical part)."""
     f = np.asarray(thrust_m_s2, dtype=float).copy()
@@ -98,7 +103,7 @@ def limit_thrust(thrust_m_s2: np.ndarray, params: VehicleParams) -> np.ndarray:
 
 def power_w(state: VehicleState, params: VehicleParams) -> float:
     """Electrical power drawn, W (hover power scaled by (thrust / weight)^1.5)."""
-    ratio = float(np.linalg.norm(state.thrust_m_s2)) / GRAVITY_M_S2
+    ratio = _norm(state.thrust_m_s2) / GRAVITY_M_S2
     return params.hover_power_w * ratio**1.5 + 5.0
 
 
@@ -169,11 +174,11 @@ def control(
     v_sp = np.zeros(3) if sp.velocity_m_s is None else np.asarray(sp.velocity_m_s, dtype=float).copy()
     if sp.position_m is not None:
         err = np.asarray(sp.position_m, dtype=float) - state.position_m
-        dist = float(np.linalg.norm(err))
+        dist = _norm(err)
         if dist > 1e-9:
             stop = math.sqrt(2.0 * gains.stop_accel_fraction * limits.max_accel_m_s2 * dist)
             v_sp = v_sp + err / dist * min(gains.position_per_s * dist, stop)
-    speed = float(np.linalg.norm(v_sp))
+    speed = _norm(v_sp)
     if speed > limits.max_speed_m_s:
         v_sp *= limits.max_speed_m_s / speed
     if limits.max_climb_m_s is not None:
@@ -183,11 +188,11 @@ def control(
     a_ff = np.zeros(3) if sp.acceleration_m_s2 is None else np.asarray(sp.acceleration_m_s2, dtype=float)
     v_err = v_sp - state.velocity_m_s
     a_sp = a_ff + gains.velocity_per_s * v_err + ctrl.integral_m_s2
-    norm = float(np.linalg.norm(a_sp))
+    norm = _norm(a_sp)
     saturated = norm > limits.max_accel_m_s2
     if saturated:
         a_sp *= limits.max_accel_m_s2 / norm
-    v_now = float(np.linalg.norm(state.velocity_m_s))
+    v_now = _norm(state.velocity_m_s)
     if v_now > 1e-6:  # speed governor: never accelerate along the velocity past the speed limit
         along = state.velocity_m_s / v_now
         a_along = float(a_sp @ along)
@@ -204,7 +209,7 @@ def control(
         yaw = state.yaw_rad + float(sp.yaw_rate_rad_s) * dt_s
     else:
         yaw = state.yaw_rad
-    return ThrustCommand(thrust, yaw), replace(ctrl, integral_m_s2=integral)
+    return ThrustCommand(thrust, yaw), ControllerState(integral)
 
 
 def idle() -> ThrustCommand:
