@@ -225,9 +225,20 @@ def cmd_eval(args: argparse.Namespace) -> int:
     command = "corridor " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["eval"] else "corridor eval"
     docs = Path(args.docs) if args.docs else None
     from companion.flight.executor import Latency
+    from sim.pool import default_workers
 
+    workers = default_workers() if args.workers is None else args.workers
     return report.run(
-        args.mission, planners, powers, args.seeds, Path(args.out), docs, command, latency=Latency(args.latency)
+        args.mission,
+        planners,
+        powers,
+        args.seeds,
+        Path(args.out),
+        docs,
+        command,
+        latency=Latency(args.latency),
+        workers=workers,
+        scheduler=args.scheduler,
     )
 
 
@@ -247,6 +258,16 @@ def cmd_reliability(args: argparse.Namespace) -> int:
         fly_runs=not args.from_runs,
         only=tuple(k.strip() for k in args.only.split(",") if k.strip()) if args.only else (),
     )
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected at least 1, got {value}")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -413,6 +434,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="measured",
         choices=("measured", "deterministic"),
         help="when a plan reaches the loop: after its measured solve time, or after a fixed time per kind",
+    )
+    e.add_argument("--workers", type=_positive_int, default=None, help="flights side by side (default: all cores)")
+    e.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="run the flights on a Dask cluster: tcp://HOST:8786, or 'local' for a LocalCluster of --workers",
     )
     e.set_defaults(func=cmd_eval)
     return parser

@@ -9,7 +9,6 @@ energy ∫|a|dt (Fig. 8), speed (Fig. 9), altitude (Fig. 10).
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -21,7 +20,8 @@ from companion.model.mission import Mission
 from companion.planning.corridor import boundary_at_altitude
 from companion.planning.scene import PlanRequest
 from sim.claims import PAPER_TIMES_S, claims, times
-from sim.evaluate import Run, fly
+from sim.evaluate import Run
+from sim.pool import Flight, bar, run_flights
 from sim.world import World
 
 COLORS = {
@@ -42,26 +42,18 @@ def evaluate(
     seeds: int,
     progress: bool = True,
     latency: Latency = Latency.MEASURED,
+    workers: int = 1,
+    scheduler: str | None = None,
 ) -> list[Run]:
-    combos = [(p, w, s) for w in (powers or [None]) for p in planners for s in range(seeds)]
-    runs = []
-    t0 = time.perf_counter()
-    for k, (planner, power, seed) in enumerate(combos):
-        m = mission.with_node_power(power) if power is not None else mission
-        if progress:
-            _bar(k, len(combos), f"{planner} {m.nodes[0].power_mw:g} mW seed {seed}", time.perf_counter() - t0)
-        runs.append(fly(m, planner, mission.seed + seed, latency=latency))
-    if progress:
-        _bar(len(combos), len(combos), "done", time.perf_counter() - t0)
-        print(file=sys.stderr)
-    return runs
-
-
-def _bar(done: int, total: int, what: str, elapsed: float) -> None:
-    width = 30
-    filled = int(width * done / max(total, 1))
-    sys.stderr.write(f"\r[{'#' * filled}{'-' * (width - filled)}] {done}/{total} {elapsed:6.1f} s  {what:<36}")
-    sys.stderr.flush()
+    """Every planner × node power × seed, in that order (see :func:`sim.pool.run_flights` for where)."""
+    flights = []
+    for w in powers or [None]:
+        m = mission.with_node_power(w) if w is not None else mission
+        for p in planners:
+            for s in range(seeds):
+                label = f"{p} {m.nodes[0].power_mw:g} mW seed {s}" if m.nodes else f"{p} seed {s}"
+                flights.append(Flight(m, p, mission.seed + s, latency, label))
+    return run_flights(flights, workers, scheduler, bar if progress else None)
 
 
 def results_json(mission: Mission, runs: list[Run]) -> dict[str, Any]:
@@ -240,11 +232,13 @@ def run(
     docs: Path | None = None,
     command: str = "corridor eval",
     latency: Latency = Latency.MEASURED,
+    workers: int = 1,
+    scheduler: str | None = None,
 ) -> int:
     mission = Mission.from_file(mission_path)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    runs = evaluate(mission, planners, powers, seeds, latency=latency)
+    runs = evaluate(mission, planners, powers, seeds, latency=latency, workers=workers, scheduler=scheduler)
     wall = time.perf_counter() - t0
     (out / "results.json").write_text(json.dumps(results_json(mission, runs), indent=1) + "\n")
     figs = figures(mission, runs, out)

@@ -20,16 +20,33 @@ def strip(results: dict) -> dict:
     return {**results, "runs": [{k: v for k, v in r.items() if k not in TIMING_FIELDS} for r in results["runs"]]}
 
 
-def test_same_seed_same_results_and_seeds_differ(tmp_path: Path) -> None:
+def test_same_seed_same_results_serial_in_processes_and_on_dask_and_seeds_differ(tmp_path: Path) -> None:
+    """The same flights give the same results.json flown one after the other, in two local worker processes
+    and on a Dask LocalCluster of two workers (deterministic latency: the plan timing is not the machine's)."""
+    pytest.importorskip("distributed")
     mission = Mission.from_file(MISSIONS / "reference.toml")
     det = Latency.DETERMINISTIC
-    a = results_json(mission, evaluate(mission, ["dwa"], [200.0], 2, progress=False, latency=det))
-    b = results_json(mission, evaluate(mission, ["dwa"], [200.0], 2, progress=False, latency=det))
-    assert json.dumps(strip(a), sort_keys=True) == json.dumps(strip(b), sort_keys=True)
-    run0, run1 = a["runs"]
+    serial = results_json(mission, evaluate(mission, ["dwa"], [200.0], 2, progress=False, latency=det))
+    pooled = results_json(mission, evaluate(mission, ["dwa"], [200.0], 2, progress=False, latency=det, workers=2))
+    dask = results_json(
+        mission, evaluate(mission, ["dwa"], [200.0], 2, progress=False, latency=det, workers=2, scheduler="local")
+    )
+    expected = json.dumps(strip(serial), sort_keys=True)
+    assert json.dumps(strip(pooled), sort_keys=True) == expected
+    assert json.dumps(strip(dask), sort_keys=True) == expected
+    run0, run1 = serial["runs"]
     assert run0["seed"] != run1["seed"]
     assert run0["completed"] and run1["completed"]
     assert (run0["mission_time_s"], run0["energy"]) != (run1["mission_time_s"], run1["energy"])
+
+
+def test_an_unreachable_scheduler_is_a_clear_error() -> None:
+    pytest.importorskip("distributed")
+    from sim.pool import Flight, PoolError, run_flights
+
+    mission = Mission.from_file(MISSIONS / "reference.toml")
+    with pytest.raises(PoolError, match=r"127\.0\.0\.1:9"):
+        run_flights([Flight(mission, "dwa", 1)], scheduler="tcp://127.0.0.1:9", connect_timeout_s=1.0)
 
 
 def test_a_run_flies_the_same_physics_and_radio_as_sitl(tmp_path: Path) -> None:

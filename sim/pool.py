@@ -1,0 +1,141 @@
+"""Where the evaluator's flights run: this process, local worker processes, or a Dask cluster.
+
+Every flight is :func:`sim.evaluate.fly`, the same loop wherever it runs; a
+flight depends only on its mission, planner and seed (the built subproblems are
+chosen from a fixed ladder, not from what a process planned before), so the
+results are those of a serial run, returned in the order of the flights asked
+for. Local workers are spawned processes (one interpreter each: CasADi is not
+shared across fork); a Dask scheduler (``tcp://HOST:8786``) runs them on its
+workers, which need corridor installed (the mission travels with the task, so
+they need no mission files), and ``local`` starts a ``LocalCluster`` of
+``workers`` single-threaded worker processes on this machine.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import sys
+import time
+from collections.abc import Callable, Iterable
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from typing import Any
+
+from companion.flight.executor import Latency
+from companion.model.mission import Mission
+from sim.evaluate import Run, fly
+
+
+class PoolError(ConnectionError):
+    """The flights cannot be run where they were asked to (no Dask scheduler there, or no Dask installed)."""
+
+
+@dataclass(frozen=True)
+class Flight:
+    """One flight to run: the mission (node power already applied), planner, seed, latency mode."""
+
+    mission: Mission
+    planner: str
+    seed: int
+    latency: Latency = Latency.MEASURED
+    label: str = ""
+
+
+def fly_one(flight: Flight) -> Run:
+    """Run one flight (what a worker executes)."""
+    return fly(flight.mission, flight.planner, flight.seed, latency=flight.latency)
+
+
+def default_workers() -> int:
+    """All cores of this machine."""
+    return max(1, os.cpu_count() or 1)
+
+
+Progress = Callable[[int, int, str, float], None]
+
+
+def bar(done: int, total: int, what: str, elapsed_s: float) -> None:
+    """A progress bar with an ETA on stderr."""
+    width = 30
+    filled = int(width * done / max(total, 1))
+    eta = f"ETA {elapsed_s / done * (total - done):6.0f} s" if done else "ETA      ? s"
+    sys.stderr.write(f"\r[{'#' * filled}{'-' * (width - filled)}] {done}/{total} {elapsed_s:6.1f} s {eta}  {what:<36}")
+    sys.stderr.flush()
+    if done == total:
+        sys.stderr.write("\n")
+
+
+def run_flights(
+    flights: list[Flight],
+    workers: int = 1,
+    scheduler: str | None = None,
+    progress: Progress | None = None,
+    connect_timeout_s: float = 10.0,
+) -> list[Run]:
+    """Fly every flight; returns the runs in the order of ``flights``.
+
+    ``workers`` ≤ 1 and no scheduler: one after the other in this process.
+    ``scheduler``: a Dask scheduler address, or ``local`` for a LocalCluster of ``workers``.
+    """
+    if scheduler:
+        return _dask(flights, workers, scheduler, progress, connect_timeout_s)
+    if workers <= 1 or len(flights) <= 1:
+        out = []
+        t0 = time.perf_counter()
+        for k, f in enumerate(flights):
+            if progress:
+                progress(k, len(flights), f.label, time.perf_counter() - t0)
+            out.append(fly_one(f))
+        if progress:
+            progress(len(flights), len(flights), "done", time.perf_counter() - t0)
+        return out
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(workers, len(flights)), mp_context=ctx) as pool:
+        futures = {pool.submit(fly_one, f): k for k, f in enumerate(flights)}
+        return _gather(futures, flights, progress, as_completed(futures))
+
+
+def _gather(futures: dict[Any, int], flights: list[Flight], progress: Progress | None, done: Iterable) -> list[Run]:
+    results: list[Run | None] = [None] * len(flights)
+    t0 = time.perf_counter()
+    if progress:
+        progress(0, len(flights), "", 0.0)
+    for n, fut in enumerate(done, start=1):
+        k = futures[fut]
+        results[k] = fut.result()
+        if progress:
+            progress(n, len(flights), flights[k].label, time.perf_counter() - t0)
+    assert all(r is not None for r in results)
+    return [r for r in results if r is not None]
+
+
+def _dask(
+    flights: list[Flight], workers: int, scheduler: str, progress: Progress | None, timeout_s: float
+) -> list[Run]:
+    try:
+        from distributed import Client, LocalCluster
+        from distributed import as_completed as dask_completed
+    except ImportError as exc:
+        raise PoolError("a Dask scheduler needs the 'distributed' package (pip install 'corridor[cluster]')") from exc
+    cluster = None
+    try:
+        if scheduler == "local":
+            cluster = LocalCluster(
+                n_workers=max(1, workers), threads_per_worker=1, processes=True, dashboard_address=None
+            )
+            client = Client(cluster)
+        else:
+            client = Client(scheduler, timeout=f"{timeout_s}s")
+    except OSError as exc:
+        if cluster is not None:
+            cluster.close()
+        raise PoolError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from exc
+    try:
+        futs: list[Future] = client.map(fly_one, flights, pure=False)
+        index = {f: k for k, f in enumerate(futs)}
+        return _gather(index, flights, progress, dask_completed(futs))
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
