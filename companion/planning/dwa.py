@@ -64,9 +64,19 @@ def window(accel: np.ndarray, cfg: DwaConfig, max_accel: float) -> np.ndarray:
     gx = np.linspace(-reach, reach, cfg.samples_xy)
     gz = np.linspace(-reach, reach, cfg.samples_z)
     cand = accel + np.stack(np.meshgrid(gx, gx, gz, indexing="ij"), axis=-1).reshape(-1, 3)
-    norm = np.linalg.norm(cand, axis=1)
+    norm = np.sqrt(np.einsum("ij,ij->i", cand, cand))
     scale = np.minimum(1.0, max_accel / np.maximum(norm, 1e-9))
-    return np.unique(np.round(cand * scale[:, None], 9), axis=0)
+    return _unique_rows(np.round(cand * scale[:, None], 9))
+
+
+def _unique_rows(a: np.ndarray) -> np.ndarray:
+    """The distinct rows of ``a`` (C, 3) in lexicographic order: ``np.unique(a, axis=0)``, without its row sort
+    through a structured view (a third of a DWA period)."""
+    order = np.lexsort(a.T[::-1])
+    rows = a[order]
+    keep = np.ones(rows.shape[0], dtype=bool)
+    keep[1:] = np.any(rows[1:] != rows[:-1], axis=1)
+    return rows[keep]
 
 
 def dock(state: KinematicState, end_m: np.ndarray, slots: int, dt: float) -> np.ndarray:
@@ -144,11 +154,12 @@ class DwaPlanner:
             cands = window(state.acceleration_m_s2, cfg, u.max_accel_m_s2)
             pos, vel, jerk = self._rollouts(state, cands, dt, steps)
             flat = pos.reshape(-1, 3)
-            speed = np.linalg.norm(vel, axis=2)
+            speed = np.sqrt(np.einsum("chk,chk->ch", vel, vel))
+            lo, hi = pos.min(axis=1), pos.max(axis=1)  # (C, 3) each
             ok = speed.max(axis=1) <= u.max_speed_m_s
-            ok &= (pos[:, :, 2].min(axis=1) >= u.min_alt_m) & (pos[:, :, 2].max(axis=1) <= u.max_alt_m)
-            ok &= (pos[:, :, 0].min(axis=1) >= x0) & (pos[:, :, 0].max(axis=1) <= x1)
-            ok &= (pos[:, :, 1].min(axis=1) >= y0) & (pos[:, :, 1].max(axis=1) <= y1)
+            ok &= (lo[:, 2] >= u.min_alt_m) & (hi[:, 2] <= u.max_alt_m)
+            ok &= (lo[:, 0] >= x0) & (hi[:, 0] <= x1)
+            ok &= (lo[:, 1] >= y0) & (hi[:, 1] <= y1)
             if m.obstacles:
                 clear = clearance_m(flat, m.obstacles, m.planner.safe_distance_m).reshape(pos.shape[:2])
                 ok &= clear.min(axis=1) >= cfg.clearance_margin_m
