@@ -82,6 +82,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from companion import bench
 
     mission = _mission(args.mission, args.node_power_mw)
+    if args.planner is None:  # every figure of the speed table (flies the evaluator: imported here only)
+        from sim import speed
+
+        figures = speed.figures(mission, lambda what: print(f"bench: {what}", file=sys.stderr, flush=True))
+        print(json.dumps(figures, indent=1))
+        return EXIT_OK
     result = bench.run(mission, args.planner, args.max_replans)
     print(json.dumps(result, indent=1))
     return EXIT_OK if result["status"] in ("optimal", "feasible") else EXIT_FAILED
@@ -285,9 +291,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="write the plan JSON here")
     p.set_defaults(func=cmd_plan)
 
-    b = sub.add_parser("bench", help="planner latency: cold plan and warm replans (JSON on stdout)")
+    b = sub.add_parser("bench", help="speed figures, or one planner's cold plan and warm replans (JSON on stdout)")
     b.add_argument("mission")
-    b.add_argument("--planner", default="cfc-sca-fast", choices=PLANNERS)
+    b.add_argument(
+        "--planner", default=None, choices=PLANNERS, help="just this planner's latency (default: every figure)"
+    )
     b.add_argument("--node-power-mw", type=float, default=None)
     b.add_argument("--max-replans", type=int, default=200)
     b.set_defaults(func=cmd_bench)

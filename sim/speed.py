@@ -1,0 +1,129 @@
+"""``corridor bench MISSION``: every figure of the speed table on this machine.
+
+The planner figures come from :func:`companion.bench.run` (the companion's
+planner on its warm loop); the evaluator's speed from a flight of
+:func:`sim.evaluate.fly`, the one flight loop on the virtual clock; the build
+on a second start from a build after this process forgot what it had built and
+computed (what is left is the disk cache, as for a new process).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Callable
+from typing import Any
+
+from companion.bench import run
+from companion.flight import plancache
+from companion.model.mission import Mission
+from companion.planning.planners import make_planner
+from companion.planning.scene import PlanRequest
+from sim.evaluate import fly
+
+#: The speed issue's table: figure → (the number before the speed work, the target, whether larger is better).
+TARGETS: dict[str, tuple[float, float, bool]] = {
+    "evaluator_speed_x": (12.0, 50.0, True),
+    "warm_replan_p95_ms": (28.5, 20.0, False),
+    "cold_plan_s": (1.6, 0.5, False),
+    "build_second_start_s": (4.5, 1.0, False),
+    "dwa_replan_p95_ms": (250.0, 50.0, False),
+    "cfc_sca_cold_plan_s": (7.7, 2.0, False),
+}
+
+
+def _forget_process_caches() -> None:
+    """Drop what this process built or computed, as a new process would start (the disk cache stays)."""
+    from companion.planning import kinematic, sca
+
+    sca._BUILT.clear()
+    kinematic._LIMITS.clear()
+
+
+def _build_before_flight(mission: Mission, planner_name: str) -> float:
+    """What the companion builds before flight: prepare, the first plan's replan ladder; the seconds of it."""
+    planner = make_planner(planner_name, mission)
+    req = PlanRequest.initial(mission, oracle=True)
+    seconds = plancache.prepare(planner, req)
+    plan = planner.plan(req)
+    if hasattr(planner, "prepare_replans") and plan.usable:
+        seconds += planner.prepare_replans(plan)
+    return seconds
+
+
+def figures(mission: Mission, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Every figure of the speed table (:data:`TARGETS`) on this machine, with what each came from.
+
+    Order matters: the first start fills an empty disk cache (a temporary
+    directory), the second start is measured after forgetting the process's
+    caches; the evaluator's run is the second flight of this process (after the
+    build), on the virtual clock.
+    """
+
+    def say(what: str) -> None:
+        if progress:
+            progress(what)
+
+    with tempfile.TemporaryDirectory(prefix="corridor-bench-cache-") as cache:  # a first start finds nothing on disk
+        saved = os.environ.get(plancache.CACHE_ENV)
+        os.environ[plancache.CACHE_ENV] = cache
+        try:
+            say("build, first start")
+            _forget_process_caches()
+            first_build_s = _build_before_flight(mission, "cfc-sca-fast")
+            say("build, second start")
+            _forget_process_caches()
+            second_build_s = _build_before_flight(mission, "cfc-sca-fast")
+        finally:
+            if saved is None:
+                os.environ.pop(plancache.CACHE_ENV, None)
+            else:
+                os.environ[plancache.CACHE_ENV] = saved
+    say("cfc-sca-fast: cold plan and warm replans")
+    fast = run(mission, "cfc-sca-fast")
+    say("dwa: replans")
+    dwa = run(mission, "dwa")
+    say("cfc-sca: cold plan on the paper's grid")
+    paper = run(mission, "cfc-sca", max_replans=0)
+    say("cfc-sca: cold plan on the paper's grid, after its build")
+    paper_again = run(mission, "cfc-sca", max_replans=0)
+    say("evaluator: one reference flight after the build")
+    fly(mission, "cfc-sca-fast", mission.seed)
+    flight = fly(mission, "cfc-sca-fast", mission.seed)
+    virtual_s = float(flight.summary["virtual_time_s"])
+    values = {
+        "evaluator_speed_x": virtual_s / flight.wall_s,
+        "warm_replan_p95_ms": fast["warm_ms"]["p95"],
+        "cold_plan_s": fast["cold_s"],
+        "build_second_start_s": second_build_s,
+        "dwa_replan_p95_ms": dwa["warm_ms"]["p95"],
+        "cfc_sca_cold_plan_s": paper_again["cold_s"],
+    }
+    table = {}
+    for name, (before, target, larger) in TARGETS.items():
+        value = values[name]
+        table[name] = {
+            "value": value,
+            "before": before,
+            "target": target,
+            "met": bool(value >= target if larger else value <= target),
+            "gain": value / before if larger else before / value,
+        }
+    return {
+        "mission": mission.name,
+        "figures": table,
+        "details": {
+            "build_first_start_s": first_build_s,
+            "evaluator": {
+                "virtual_s": virtual_s,
+                "wall_s": flight.wall_s,
+                "mission_time_s": flight.summary["mission_time_s"],
+                "completed": flight.summary["completed"],
+                "replan_ms": flight.summary.get("replan_ms"),
+            },
+            "cfc-sca-fast": fast,
+            "dwa": dwa,
+            "cfc-sca": paper_again,
+            "cfc-sca_first_cold_s": paper["cold_s"],
+        },
+    }
