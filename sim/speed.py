@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -36,19 +37,27 @@ def _forget_process_caches() -> None:
     """Drop what this process built or computed, as a new process would start (the disk cache stays)."""
     from companion.planning import kinematic, sca
 
-    sca._BUILT.clear()
+    sca.forget_built()
     kinematic._LIMITS.clear()
 
 
-def _build_before_flight(mission: Mission, planner_name: str) -> float:
-    """What the companion builds before flight: prepare, the first plan's replan ladder; the seconds of it."""
+def _companion_start(mission: Mission, planner_name: str) -> dict[str, float]:
+    """The companion's start, timed as its planner thread runs it (:mod:`companion.flight.executor`): the build
+    of the search's upper end (:func:`plancache.prepare`), the first plan, the build of the replan ladder."""
     planner = make_planner(planner_name, mission)
     req = PlanRequest.initial(mission, oracle=True)
-    seconds = plancache.prepare(planner, req)
+    prepare_s = plancache.prepare(planner, req)
+    t0 = time.perf_counter()
     plan = planner.plan(req)
-    if hasattr(planner, "prepare_replans") and plan.usable:
-        seconds += planner.prepare_replans(plan)
-    return seconds
+    first_plan_s = time.perf_counter() - t0
+    ladder_s = planner.prepare_replans(plan) if hasattr(planner, "prepare_replans") and plan.usable else 0.0
+    return {
+        "prepare_s": prepare_s,
+        "first_plan_s": first_plan_s,
+        "replan_ladder_s": ladder_s,
+        "build_s": prepare_s + ladder_s,
+        "mission_time_s": plan.mission_time_s,
+    }
 
 
 def figures(mission: Mission, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
@@ -68,12 +77,12 @@ def figures(mission: Mission, progress: Callable[[str], None] | None = None) -> 
         saved = os.environ.get(plancache.CACHE_ENV)
         os.environ[plancache.CACHE_ENV] = cache
         try:
-            say("build, first start")
+            say("build and first plan, first start")
             _forget_process_caches()
-            first_build_s = _build_before_flight(mission, "cfc-sca-fast")
-            say("build, second start")
+            first = _companion_start(mission, "cfc-sca-fast")
+            say("build and first plan, second start")
             _forget_process_caches()
-            second_build_s = _build_before_flight(mission, "cfc-sca-fast")
+            second = _companion_start(mission, "cfc-sca-fast")
         finally:
             if saved is None:
                 os.environ.pop(plancache.CACHE_ENV, None)
@@ -94,8 +103,8 @@ def figures(mission: Mission, progress: Callable[[str], None] | None = None) -> 
     values = {
         "evaluator_speed_x": virtual_s / flight.wall_s,
         "warm_replan_p95_ms": fast["warm_ms"]["p95"],
-        "cold_plan_s": fast["cold_s"],
-        "build_second_start_s": second_build_s,
+        "cold_plan_s": second["first_plan_s"],
+        "build_second_start_s": second["build_s"],
         "dwa_replan_p95_ms": dwa["warm_ms"]["p95"],
         "cfc_sca_cold_plan_s": paper_again["cold_s"],
     }
@@ -113,7 +122,9 @@ def figures(mission: Mission, progress: Callable[[str], None] | None = None) -> 
         "mission": mission.name,
         "figures": table,
         "details": {
-            "build_first_start_s": first_build_s,
+            "first_start": first,
+            "second_start": second,
+            "cold_plan_every_size_built_s": fast["cold_s"],
             "evaluator": {
                 "virtual_s": virtual_s,
                 "wall_s": flight.wall_s,

@@ -531,3 +531,8 @@ def subproblem(mission: Mission, intervals: int, config: ScaConfig) -> ConvexSub
         log.debug("built a subproblem of %d × %d slots in %.3f s", size, config.interval_slots, prob.build_time_s)
         _BUILT[key] = prob
     return _BUILT[key]
+
+
+def forget_built() -> None:
+    """Drop every built subproblem, as a new process starts (benchmarks of the build)."""
+    _BUILT.clear()
