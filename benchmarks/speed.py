@@ -21,7 +21,7 @@ BEGIN, END = "<!-- speed-table:begin -->", "<!-- speed-table:end -->"
 LABELS = {
     "evaluator_speed_x": ("evaluator, one reference run after the build (virtual-clock speed)", "×"),
     "warm_replan_p95_ms": ("warm replan p95, reference mission", "ms"),
-    "cold_plan_s": ("cold plan, reference mission, after the build", "s"),
+    "cold_plan_s": ("cold plan, reference mission: the companion's first plan on a second start", "s"),
     "build_second_start_s": ("one-time build before flight, on a second start", "s"),
     "dwa_replan_p95_ms": ("DWA replan p95", "ms"),
     "cfc_sca_cold_plan_s": ("cfc-sca (paper's grid) cold plan, after its build", "s"),
