@@ -60,6 +60,22 @@ def _companion_start(mission: Mission, planner_name: str) -> dict[str, float]:
     }
 
 
+def score(values: dict[str, float]) -> dict[str, dict[str, float | bool]]:
+    """Each figure against :data:`TARGETS`: its value, the number before, the target, whether it is met and the
+    gain over the number before (> 1 is better, whichever way the figure runs)."""
+    table: dict[str, dict[str, float | bool]] = {}
+    for name, (before, target, larger) in TARGETS.items():
+        value = float(values[name])
+        table[name] = {
+            "value": value,
+            "before": before,
+            "target": target,
+            "met": bool(value >= target if larger else value <= target),
+            "gain": value / before if larger else before / value,
+        }
+    return table
+
+
 def figures(mission: Mission, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Every figure of the speed table (:data:`TARGETS`) on this machine, with what each came from.
 
@@ -108,16 +124,7 @@ def figures(mission: Mission, progress: Callable[[str], None] | None = None) -> 
         "dwa_replan_p95_ms": dwa["warm_ms"]["p95"],
         "cfc_sca_cold_plan_s": paper_again["cold_s"],
     }
-    table = {}
-    for name, (before, target, larger) in TARGETS.items():
-        value = values[name]
-        table[name] = {
-            "value": value,
-            "before": before,
-            "target": target,
-            "met": bool(value >= target if larger else value <= target),
-            "gain": value / before if larger else before / value,
-        }
+    table = score(values)
     return {
         "mission": mission.name,
         "figures": table,
