@@ -32,6 +32,10 @@ from companion.model.mission import Mission
 log = logging.getLogger(__name__)
 
 
+#: How long the world keeps recording an external autopilot after the companion has exited, s.
+WORLD_SETTLE_S = 2.0
+
+
 def free_port(kind: int = socket.SOCK_DGRAM) -> int:
     """A free loopback port (UDP by default) for the processes of one flight."""
     with socket.socket(socket.AF_INET, kind) as s:
@@ -320,6 +324,10 @@ def run(
         progress.stop()
         for relay in relays.values():
             relay.stop()
+        if external is not None and sim.poll() is None and not stop.is_set():
+            # the world hears the autopilot on its own link, whose 1 Hz HEARTBEAT (the armed flag) can come up to a
+            # second after the companion's: let it record the disarm that ended the flight before it stops
+            time.sleep(WORLD_SETTLE_S)
         if sim.poll() is None:
             sim.send_signal(signal.SIGINT)
         try:
