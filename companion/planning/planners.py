@@ -432,7 +432,9 @@ class CfcScaPlanner:
         assert fine is not None
         m = fine.interval_slots
         n_hi = slots // m
-        att = self._probe(req, fine, n_hi, coarse.trajectory.position_m, n_hi, fine.max_iterations, False)
+        # every probe stops at its first verified iterate (a verdict is all the search needs from it); the
+        # horizon found is then polished to convergence, as on the coarse grid
+        att = self._probe(req, fine, n_hi, coarse.trajectory.position_m, n_hi, fine.max_iterations, True)
         stats["iterations"] += att.iterations
         stats["probes"].append((n_hi * m, m, att.feasible))
         if not att.feasible:
@@ -448,14 +450,16 @@ class CfcScaPlanner:
         best, hi = att, n_hi
         while hi - lo > 1:
             mid = (lo + hi) // 2
-            a = self._probe(req, fine, mid, best.trajectory.position_m, n_hi, fine.max_iterations, False)
+            a = self._probe(req, fine, mid, best.trajectory.position_m, n_hi, fine.max_iterations, True)
             stats["iterations"] += a.iterations
             stats["probes"].append((mid * m, m, a.feasible))
             if a.feasible:
                 hi, best = mid, a
             else:
                 lo = mid
-        return best
+        polish = self._probe(req, fine, hi, best.trajectory.position_m, n_hi, fine.max_iterations, False)
+        stats["iterations"] += polish.iterations
+        return polish if polish.feasible else best
 
     def replan(self, req: PlanRequest, previous: Plan) -> Plan:
         """Warm replan: the previous plan, shifted to ``req.t0_s``, as reference and guess.
