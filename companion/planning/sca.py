@@ -80,7 +80,7 @@ class ScaConfig:
     speed_weight: float = 0.0
     slack_weight: float = 1e4
     solver_max_iter: int = 50
-    fallback_max_iter: int = 150
+    fallback_max_iter: int = 80  # IPOPT converges in ≤ 37 iterations where it converges at all (5 missions)
     solver_tol: float = 1e-4
 
 
