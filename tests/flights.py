@@ -16,6 +16,10 @@ from conftest import MISSIONS, mission_dict
 REFERENCE = MISSIONS / "reference.toml"
 
 
+#: How far a vehicle following a plan may stray past the altitude band, m (the autopilot's tracking, not the plan).
+ALT_TRACKING_M = 0.1
+
+
 def run_sitl(
     out: Path, *extra: str, during=None, mission: Path = REFERENCE, timeout_s: float = 600.0
 ) -> tuple[int, str]:
@@ -82,7 +86,10 @@ def check_flight(out: Path, mission_path: Path = REFERENCE, max_gap_ms: float = 
     p = pos[window]
     (x0, y0), (x1, y1) = mission["uav"]["geofence_m"]
     assert np.all((p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1))
-    assert p[:, 2].min() >= mission["uav"]["min_alt_m"] and p[:, 2].max() <= mission["uav"]["max_alt_m"]
+    # the altitude band, to the autopilot's vertical tracking: plans may fly at the floor (collection low and early),
+    # and PX4 SIH following one dipped 18 mm below it in CI (its own controller, not the plan: plans are checked exact)
+    zlo, zhi = mission["uav"]["min_alt_m"] - ALT_TRACKING_M, mission["uav"]["max_alt_m"] + ALT_TRACKING_M
+    assert zlo <= p[:, 2].min() and p[:, 2].max() <= zhi, (p[:, 2].min(), p[:, 2].max())
     # the setpoint stream
     assert summary["setpoint_rate_hz"] >= 20.0
     assert summary["setpoint_max_gap_ms"] <= max_gap_ms
