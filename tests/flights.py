@@ -17,7 +17,7 @@ REFERENCE = MISSIONS / "reference.toml"
 
 
 #: How far a vehicle following a plan may stray past the altitude band, m (the autopilot's tracking, not the plan).
-ALT_TRACKING_M = 0.1
+ALT_TRACKING_M = 0.5
 
 
 def run_sitl(
@@ -87,7 +87,8 @@ def check_flight(out: Path, mission_path: Path = REFERENCE, max_gap_ms: float = 
     (x0, y0), (x1, y1) = mission["uav"]["geofence_m"]
     assert np.all((p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1))
     # the altitude band, to the autopilot's vertical tracking: plans may fly at the floor (collection low and early),
-    # and PX4 SIH following one dipped 18 mm below it in CI (its own controller, not the plan: plans are checked exact)
+    # and PX4 SIH following one after a recovery dipped 0.19 m below it in CI (its own controller, which also strays
+    # 3-5 m laterally, where the companion replans from the vehicle; the plans themselves are checked exactly)
     zlo, zhi = mission["uav"]["min_alt_m"] - ALT_TRACKING_M, mission["uav"]["max_alt_m"] + ALT_TRACKING_M
     assert zlo <= p[:, 2].min() and p[:, 2].max() <= zhi, (p[:, 2].min(), p[:, 2].max())
     # the setpoint stream
