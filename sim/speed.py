@@ -38,7 +38,7 @@ def _forget_process_caches() -> None:
     from companion.planning import kinematic, sca
 
     sca.forget_built()
-    kinematic._LIMITS.clear()
+    kinematic.forget()
 
 
 def _companion_start(mission: Mission, planner_name: str) -> dict[str, float]:

@@ -199,6 +199,11 @@ def remember(key: str, limit: KinematicLimit) -> None:
     _LIMITS[key] = limit
 
 
+def forget() -> None:
+    """Drop every limit this process has, as a new process starts (benchmarks of the build)."""
+    _LIMITS.clear()
+
+
 def _compute(mission: Mission, start: tuple[float, float, float]) -> KinematicLimit:
     u = mission.uav
     s, e = np.array(start), np.asarray(u.end_m, dtype=float)

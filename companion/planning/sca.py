@@ -207,7 +207,7 @@ class ConvexSubproblem:
     def _build(self) -> None:
         """The subproblem as one SX NLP, variables and constraints stage by stage.
 
-        Built directly in SX (no Opti/MX graph to expand): a tenth of the time.
+        Built directly in SX (no Opti/MX graph to expand): about half the time of the Opti build.
         Per stage the order fatrop's structure detection wants: the variables
         x_k then u_k; the gap-closing constraint x_{k+1} − F(x_k, u_k) = 0
         first, then the stage's path constraints.
