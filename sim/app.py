@@ -24,6 +24,8 @@ from sim.mavlink_server import Link, MavlinkServer
 log = logging.getLogger(__name__)
 
 DEFAULT_MAVLINK = "udpout:127.0.0.1:14540"
+#: How often the truth rows so far are appended to the truth file, simulator s.
+TRUTH_FLUSH_S = 0.5
 
 
 class Simulator:
@@ -71,6 +73,7 @@ class Simulator:
         self.feed = feed
         t0 = time.monotonic()
         sim_t = 0.0
+        next_truth_flush_s = TRUTH_FLUSH_S
         log.info("simulator up: MAVLink %s, Zenoh %s", ", ".join(self.urls), self.zenoh_config or self.zenoh_endpoint)
         try:
             while not stop.is_set():
@@ -92,6 +95,9 @@ class Simulator:
                     )
                 server.flush_events(sim_t)
                 server.stream(sim_t)
+                if self.truth_out is not None and sim_t >= next_truth_flush_s:
+                    next_truth_flush_s += TRUTH_FLUSH_S
+                    feed.append_truth(self.truth_out)
                 sleep = self.dt_s - (time.monotonic() - t0 - sim_t)
                 if sleep > 0:
                     time.sleep(sleep)

@@ -62,6 +62,7 @@ class WorldFeed:
         self.wall = wall
         self.world, self.sensing, self.radio = build(mission)
         self.truth: list[dict[str, Any]] = []
+        self._truth_written = 0  # rows of self.truth already in the truth file (append_truth)
         self._slot_s = mission.planner.slot_s
         self._report_s = 1.0 / mission.sensing.report_rate_hz
         self._next_slot, self._next_report, self._next_truth, self._next_log = self._slot_s, 0.0, 0.0, 0.0
@@ -124,12 +125,22 @@ class WorldFeed:
         for node, bits in zip(self.mission.nodes, self.radio.received_bits, strict=True):
             rec.scalar(f"truth_bits_received/{node.id}", float(bits))
 
+    def append_truth(self, path: Path) -> None:
+        """Append the truth rows not yet written to ``path`` (JSON lines), so that a reader on the same disk (the
+        compose flight's companion, a crash post-mortem) sees the flight up to the last second; the first call
+        starts the file afresh."""
+        if self._truth_written == 0:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text("", encoding="utf-8")
+        rows = self.truth[self._truth_written :]
+        if rows:
+            with path.open("a", encoding="utf-8") as fh:
+                fh.writelines(json.dumps(row) + "\n" for row in rows)
+        self._truth_written = len(self.truth)
+
     def write_truth(self, path: Path) -> None:
-        """The truth rows (JSON lines) to ``path`` and the world's counters to ``world.json`` beside it."""
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with path.open("w", encoding="utf-8") as fh:
-            for row in self.truth:
-                fh.write(json.dumps(row) + "\n")
+        """The remaining truth rows (JSON lines) to ``path`` and the world's counters to ``world.json`` beside it."""
+        self.append_truth(path)
         counters = {"reports_published": self.reports_published, "reports_corrupted": self.sensing.burst_reports}
         path.with_name("world.json").write_text(json.dumps(counters, indent=1) + "\n")
 
