@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -17,6 +18,13 @@ from pathlib import Path
 import numpy as np
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_REFUSED = 0, 1, 2, 3
+#: How long ``corridor companion --truth`` waits for the simulator's last truth rows, s.
+TRUTH_SETTLE_S = 1.5
+
+
+def _env(name: str, default: str | None = None) -> str | None:
+    """``CORRIDOR_<name>`` from the environment, else ``default``: the companion's settings without a command line."""
+    return os.environ.get(f"CORRIDOR_{name}") or default
 
 
 def _mission(path: str, power_mw: float | None = None):
@@ -163,8 +171,14 @@ def cmd_companion(args: argparse.Namespace) -> int:
     from companion.flight.autopilots import AutopilotKind
     from companion.flight.loop import ExitReason
     from companion.model.faults import FaultSpec
+    from companion.model.mission import MissionError
     from companion.model.signing import SigningKey
+    from companion.planning.planners import PLANNERS, PlannerError
 
+    if args.mission is None:
+        raise MissionError("companion: no mission file (give MISSION or set CORRIDOR_MISSION)")
+    if args.planner not in PLANNERS:
+        raise PlannerError(f"unknown planner {args.planner!r} (expected one of {', '.join(PLANNERS)})")
     mission = _mission(args.mission, args.node_power_mw)
     print(f"corridor companion: {mission.name}, autopilot on {args.mavlink}, writing {args.out}", flush=True)
     reason, summary = app.run(
@@ -188,7 +202,22 @@ def cmd_companion(args: argparse.Namespace) -> int:
         + (f", mission time {summary['mission_time_s']:.1f} s" if summary.get("mission_time_s") else ""),
         flush=True,
     )
+    if args.truth:
+        return _score_against_truth(mission, Path(args.truth), Path(args.out))
     return EXIT_OK if reason is ExitReason.COMPLETED else EXIT_FAILED
+
+
+def _score_against_truth(mission, truth_path: Path, out: Path) -> int:
+    """The compose flight's verdict: summary.json from the simulator's truth file, once it has caught up."""
+    import time
+
+    from companion import sitl
+
+    time.sleep(TRUTH_SETTLE_S)  # the simulator appends its truth rows twice a second
+    summary, _ = sitl.score(mission, truth_path, out, "builtin")
+    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n", encoding="utf-8")
+    print(f"corridor companion: against the truth: {sitl.outcome(summary)}; wrote {out / 'summary.json'}", flush=True)
+    return EXIT_OK if summary["completed"] else EXIT_FAILED
 
 
 def cmd_sitl(args: argparse.Namespace) -> int:
@@ -328,12 +357,33 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.set_defaults(func=cmd_sim)
 
-    c = sub.add_parser("companion", help="the flight process: ingest, replanning loop, setpoints, recording")
-    c.add_argument("mission")
-    c.add_argument("--mavlink", default="udpin:0.0.0.0:14540", help="pymavlink URL of the autopilot")
-    c.add_argument("--zenoh", default=None, help="Zenoh JSON5 config (default: hub listening on tcp/127.0.0.1:7447)")
-    c.add_argument("--out", default="runs/companion", help="directory for companion.rrd and companion.json")
-    c.add_argument("--planner", default="cfc-sca-fast", choices=PLANNERS)
+    c = sub.add_parser(
+        "companion",
+        help="the flight process: ingest, replanning loop, setpoints, recording",
+        description="Every option marked [env NAME] may instead come from that environment variable (a unit file's "
+        "Environment=/EnvironmentFile=), the command line winning.",
+    )
+    c.add_argument("mission", nargs="?", default=_env("MISSION"), help="mission file (TOML) [env CORRIDOR_MISSION]")
+    c.add_argument(
+        "--mavlink",
+        default=_env("MAVLINK", "udpin:0.0.0.0:14540"),
+        help="pymavlink URL of the autopilot (default udpin:0.0.0.0:14540) [env CORRIDOR_MAVLINK]",
+    )
+    c.add_argument(
+        "--zenoh",
+        default=_env("ZENOH"),
+        help="Zenoh JSON5 config (default: hub listening on tcp/127.0.0.1:7447) [env CORRIDOR_ZENOH]",
+    )
+    c.add_argument(
+        "--out",
+        default=_env("OUT", "runs/companion"),
+        help="directory for companion.rrd and companion.json (default runs/companion) [env CORRIDOR_OUT]",
+    )
+    c.add_argument(
+        "--planner",
+        default=_env("PLANNER", "cfc-sca-fast"),
+        help=f"one of {', '.join(PLANNERS)} (default cfc-sca-fast) [env CORRIDOR_PLANNER]",
+    )
     c.add_argument("--node-power-mw", type=float, default=None)
     c.add_argument("--recording-id", default=None)
     c.add_argument("--epoch-s", type=float, default=None)
@@ -359,9 +409,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     c.add_argument(
         "--signing-key",
+        default=_env("SIGNING_KEY"),
+        metavar="FILE",
+        help="MAVLink 2 signing with this 32-byte key (raw or 64 hex digits, mode 0600); unsigned messages dropped "
+        "[env CORRIDOR_SIGNING_KEY]",
+    )
+    c.add_argument(
+        "--truth",
         default=None,
         metavar="FILE",
-        help="MAVLink 2 signing with this 32-byte key (raw or 64 hex digits, mode 0600); unsigned messages dropped",
+        help="simulation only (the compose flight): after the flight, score it against the simulator's ground "
+        "truth (truth.jsonl, appended as it flies), write summary.json beside companion.json and exit 0 only if "
+        "the truth says the mission completed",
     )
     c.set_defaults(func=cmd_companion)
 

@@ -340,7 +340,18 @@ def run(
             signal.signal(s, handler)
         sim_log.close()
         comp_log.close()
-    truth_path, comp_path = out / "truth.jsonl", out / "companion.json"
+    summary, companion = score(mission, out / "truth.jsonl", out, autopilot)
+    if faults:
+        summary["faults"] = _fault_report(schedule, relays, companion, summary)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    print(f"corridor sitl: {outcome(summary)}; wrote {out / 'summary.json'}", flush=True)
+    return 0 if summary["completed"] else 1
+
+
+def score(mission: Mission, truth_path: Path, out: Path, autopilot: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """summary.json's fields for the flight in ``out`` (its companion.json, world.json) against the simulator's
+    ground truth in ``truth_path``; also returns the companion's own record. A missing companion.json is a crash."""
+    comp_path = out / "companion.json"
     truth = [json.loads(line) for line in truth_path.read_text().splitlines()] if truth_path.exists() else []
     companion = json.loads(comp_path.read_text()) if comp_path.exists() else {"exit": "crashed"}
     summary = summarize(mission, truth, companion)
@@ -348,24 +359,23 @@ def run(
     summary["autopilot_limits"] = companion.get("autopilot_limits")
     summary["mavlink_signing"] = companion.get("mavlink_signing", False)
     summary["unsigned_rejected"] = companion.get("unsigned_rejected", 0)
-    world_path = out / "world.json"
+    world_path = truth_path.with_name("world.json")
     if world_path.exists():
         summary["world"] = json.loads(world_path.read_text())
-    if faults:
-        summary["faults"] = _fault_report(schedule, relays, companion, summary)
-    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return summary, companion
+
+
+def outcome(summary: dict[str, Any]) -> str:
+    """One line: completed or not, why, the mission time against the lower bound and the data per node."""
     mt = summary.get("mission_time_s")
-    print(
-        f"corridor sitl: {'completed' if summary['completed'] else 'NOT completed'} ({summary['exit']}), "
+    return (
+        f"{'completed' if summary['completed'] else 'NOT completed'} ({summary['exit']}), "
         + (f"mission time {mt:.1f} s = {mt / summary['lower_bound_s']:.2f} × lower bound, " if mt else "")
         + ", ".join(
             f"{k} {v / 1e3:.1f}/{summary['bits_required'][k] / 1e3:.1f} kbit"
             for k, v in summary["bits_collected"].items()
         )
-        + f"; wrote {out / 'summary.json'}",
-        flush=True,
     )
-    return 0 if summary["completed"] else 1
 
 
 def _fault_report(schedule: FaultSchedule, relays: dict[FaultKind, Relay], companion: dict, summary: dict) -> list:
