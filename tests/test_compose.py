@@ -1,0 +1,60 @@
+"""The Docker image and compose file, built and flown: ``docker/compose.yaml`` with podman-compose.
+
+The reference mission flies in two containers (simulator, companion) on the host's
+loopback; the run's exit code is the companion's verdict against the simulator's
+ground truth, and the flight is checked from truth.jsonl by the same independent
+code as the SITL test, the recordings read back.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import uuid
+from pathlib import Path
+
+import pytest
+from flights import check_flight, check_recordings
+
+pytestmark = [pytest.mark.container, pytest.mark.slow]
+ROOT = Path(__file__).resolve().parents[1]
+COMPOSE = ROOT / "docker" / "compose.yaml"
+
+
+def _compose(project: str, *args: str, env: dict[str, str], timeout_s: float) -> subprocess.CompletedProcess:
+    cmd = ["podman-compose", "-p", project, "-f", str(COMPOSE), *args]
+    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout_s, check=False)
+
+
+def test_compose_flies_the_reference_mission(tmp_path: Path) -> None:
+    if shutil.which("podman-compose") is None or shutil.which("podman") is None:
+        pytest.skip("podman and podman-compose are not installed (../shared/tools/container-engine.sh sets them up)")
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    runs.chmod(0o777)  # the image runs as uid 1000
+    project = f"corridor-test-{uuid.uuid4().hex[:8]}"
+    env = {**os.environ, "CORRIDOR_RUNS": str(runs), "CORRIDOR_RECORDING_ID": project}
+    try:
+        run = _compose(
+            project,
+            "up",
+            "--build",
+            "--abort-on-container-exit",
+            "--exit-code-from",
+            "companion",
+            env=env,
+            timeout_s=1200,
+        )
+    finally:
+        _compose(project, "down", env=env, timeout_s=120)
+    log = run.stdout[-6000:] + run.stderr[-3000:]
+    assert run.returncode == 0, log
+    out = runs / "compose"
+    assert "against the truth: completed" in run.stdout, log
+    summary = check_flight(out)
+    assert summary["completed"] and summary["exit"] == "completed"
+    assert summary["replans"] >= 10
+    assert json.loads((out / "companion.json").read_text())["exit"] == "completed"
+    check_recordings(out, summary)
