@@ -19,7 +19,7 @@ from companion.flight.autopilots import AutopilotKind
 from companion.flight.ingest import Inbox, Ingest
 from companion.flight.link import VehicleLink
 from companion.flight.loop import ExitReason, FlightLoop, LoopConfig, Resume
-from companion.flight.recording import Recorder
+from companion.flight.recording import MIN_FREE_BYTES, Recorder
 from companion.model import bus
 from companion.model.faults import FaultSpec
 from companion.model.mission import Mission
@@ -174,6 +174,7 @@ def run(
     resume: bool = False,
     faults: tuple[FaultSpec, ...] = (),
     signing_key: SigningKey | None = None,
+    recording_min_free_mb: float = MIN_FREE_BYTES / 2**20,
 ) -> tuple[ExitReason, dict]:
     """Fly the mission; returns the exit reason and the loop's summary (also written to out_dir).
 
@@ -204,7 +205,7 @@ def run(
         journal_path.unlink()  # a new flight into this directory: a new journal
     epoch = epoch_s if epoch_s is not None else time.time()
     rrd = out_dir / ("companion.resumed.rrd" if resume else "companion.rrd")
-    recorder = Recorder(rrd, recording_id or str(uuid.uuid4()))
+    recorder = Recorder(rrd, recording_id or str(uuid.uuid4()), min_free_bytes=int(recording_min_free_mb * 2**20))
     writer = journal.Journal(journal_path)
     link = VehicleLink(mavlink_url, mission, autopilot=autopilot, signing_key=signing_key)
     session = None
@@ -293,6 +294,7 @@ def run(
             "track_sigma_peak_m": sink.track_sigma_peak_m,
             "mavlink_signing": signing_key is not None,
             "unsigned_rejected": link.unsigned_rejected,
+            "recording_stopped_low_disk": recorder.stopped_low_disk,
         }
         (out_dir / "companion.json").write_text(json.dumps(summary, indent=1) + "\n")
         return reason, summary

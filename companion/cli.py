@@ -180,7 +180,18 @@ def cmd_companion(args: argparse.Namespace) -> int:
     if args.planner not in PLANNERS:
         raise PlannerError(f"unknown planner {args.planner!r} (expected one of {', '.join(PLANNERS)})")
     mission = _mission(args.mission, args.node_power_mw)
-    print(f"corridor companion: {mission.name}, autopilot on {args.mavlink}, writing {args.out}", flush=True)
+    resume = args.resume
+    if args.auto_resume and not resume:
+        import time
+
+        from companion.flight import outdir
+
+        resume = outdir.claim(Path(args.out), mission.name, int(args.keep_free_mb * 2**20), time.time())
+    print(
+        f"corridor companion: {mission.name}, autopilot on {args.mavlink}, writing {args.out}"
+        + (" (resuming its flight)" if resume else ""),
+        flush=True,
+    )
     reason, summary = app.run(
         mission,
         args.mavlink,
@@ -193,9 +204,10 @@ def cmd_companion(args: argparse.Namespace) -> int:
         args.time_limit_s,
         args.link_wait_s,
         None if args.autopilot == "auto" else AutopilotKind(args.autopilot),
-        resume=args.resume,
+        resume=resume,
         faults=tuple(FaultSpec.parse(f) for f in args.inject_fault),
         signing_key=SigningKey.load(args.signing_key) if args.signing_key else None,
+        recording_min_free_mb=args.min_free_mb,
     )
     print(
         f"corridor companion: exit: {reason.value}"
@@ -413,6 +425,28 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="MAVLink 2 signing with this 32-byte key (raw or 64 hex digits, mode 0600); unsigned messages dropped "
         "[env CORRIDOR_SIGNING_KEY]",
+    )
+    c.add_argument(
+        "--auto-resume",
+        action="store_true",
+        default=_env("AUTO_RESUME") == "1",
+        help="for a service that restarts: resume OUT's flight if it is unfinished (the process died in flight), "
+        "else move a finished one aside to OUT-<UTC time> and delete the oldest of those while the disk has less "
+        "than --keep-free-mb free [env CORRIDOR_AUTO_RESUME=1]",
+    )
+    c.add_argument(
+        "--keep-free-mb",
+        type=float,
+        default=_env("KEEP_FREE_MB", "2000"),
+        help="--auto-resume keeps this much disk free by deleting old flights (default 2000) "
+        "[env CORRIDOR_KEEP_FREE_MB]",
+    )
+    c.add_argument(
+        "--min-free-mb",
+        type=float,
+        default=_env("MIN_FREE_MB", "200"),
+        help="the recording stops cleanly (the flight goes on) below this much free disk (default 200) "
+        "[env CORRIDOR_MIN_FREE_MB]",
     )
     c.add_argument(
         "--truth",

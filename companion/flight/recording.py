@@ -17,13 +17,29 @@ process saves its own ``.rrd`` and the viewer merges files of one recording id
 
 from __future__ import annotations
 
+import logging
 import math
+import shutil
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from companion.model.mission import Mission
+
+log = logging.getLogger(__name__)
+
+#: Free space below which a recording stops (closed cleanly, the flight goes on), bytes.
+MIN_FREE_BYTES = 200 * 1024 * 1024
+#: How many ``time()`` calls (one per logged sample) between two free-space checks.
+DISK_CHECK_EVERY = 250
+
+
+class _Stopped:
+    """Stands in for the RecordingStream once a recording has stopped: every call is a no-op."""
+
+    def __getattr__(self, name: str) -> Any:
+        return lambda *args, **kwargs: None
 
 
 def blueprint() -> Any:
@@ -46,11 +62,25 @@ def blueprint() -> Any:
 class Recorder:
     """A RecordingStream object (never the global stream), saving to ``path``."""
 
-    def __init__(self, path: str | Path, recording_id: str, application_id: str = "corridor") -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        recording_id: str,
+        application_id: str = "corridor",
+        min_free_bytes: int = MIN_FREE_BYTES,
+        free_bytes: Any = None,
+    ) -> None:
+        """``min_free_bytes``: below this much free space on the recording's disk the recording is flushed, closed
+        and stops (``stopped_low_disk``), so a full disk never ends a flight or corrupts the file; ``free_bytes``
+        (a callable of the folder, default :func:`shutil.disk_usage`'s free) is for tests."""
         self.path = Path(path)
         self.recording_id = recording_id
         self.application_id = application_id
+        self.min_free_bytes = min_free_bytes
+        self._free_bytes = free_bytes or (lambda folder: shutil.disk_usage(folder).free)
         self.rec: Any = None
+        self.stopped_low_disk = False
+        self._ticks = 0
         self._path_flown: list[np.ndarray] = []
 
     def open(self) -> None:
@@ -62,12 +92,28 @@ class Recorder:
         self.rec.save(str(self.path), default_blueprint=blueprint())
 
     def close(self) -> None:
-        if self.rec is not None:
+        if self.rec is not None and not isinstance(self.rec, _Stopped):
             self.rec.flush()
             self.rec.disconnect()
-            self.rec = None
+        self.rec = None
+
+    def _check_disk(self) -> None:
+        free = self._free_bytes(self.path.parent)
+        if free < self.min_free_bytes:
+            log.warning(
+                "recording %s stopped: %.0f MB free on its disk, below %.0f MB (the flight goes on)",
+                self.path,
+                free / 1e6,
+                self.min_free_bytes / 1e6,
+            )
+            self.close()
+            self.rec = _Stopped()
+            self.stopped_low_disk = True
 
     def time(self, mission_s: float, wall_s: float) -> None:
+        if self._ticks % DISK_CHECK_EVERY == 0 and not self.stopped_low_disk:
+            self._check_disk()
+        self._ticks += 1
         self.rec.set_time("sim", duration=max(mission_s, 0.0))
         self.rec.set_time("wall", timestamp=wall_s)
 
