@@ -58,6 +58,7 @@ class Sink:
         self._rejected_logged = 0
         self.track_sigma_peak_m = 0.0  # the largest 1σ of any track's prediction in flight
         self._statustexts_seen = 0
+        self._marked: set[str] = set()  # the flight/markers already logged
 
     def _time(self, now: float) -> None:
         self.rec.time(now - self.epoch_s, now)
@@ -139,7 +140,14 @@ class Sink:
                 self.rec.corridor(node.id, boundary_at_altitude(req, i, altitude, req.t0_s))
         self.publish(bus.uav_key(self.mission.name, UAV_ID, "plan"), plan.to_json(self.mission))
 
+    def mark(self, text: str, wall_s: float | None) -> None:
+        if wall_s is not None and text not in self._marked:
+            self._marked.add(text)
+            self.rec.marker(text, wall_s, wall_s - self.epoch_s)
+
     def _status(self, loop: FlightLoop, now: float) -> None:
+        self.mark("mission start", loop.stats.mission_start_s)
+        self.mark("mission complete", loop.stats.completed_s)
         if self.journal is not None:
             self.journal.progress(now, loop.stats.mission_start_s, dict(self.ingest.bits_received), loop.phase.value)
         t = loop.link.telemetry
@@ -214,6 +222,11 @@ def run(
     writer.open()
     try:
         recorder.mission(mission)
+        source = Path(mission.source)
+        if source.is_file():
+            recorder.document("mission/file", source.read_text(encoding="utf-8"))
+        settings = {"planner": planner_name, "node_power_mw": [n.power_mw for n in mission.nodes], "epoch_s": epoch}
+        recorder.document("flight/settings", json.dumps(settings))
         link.open()
         session = zenoh.open(bus.config(bus.Role.HUB, zenoh_config))
         inbox.subscribe(session)
@@ -271,6 +284,9 @@ def run(
         )
         holder.append(loop)
         reason = loop.run(stop)
+        sink.mark("mission start", loop.stats.mission_start_s)
+        sink.mark("mission complete", loop.stats.completed_s)
+        sink.mark(f"exit {reason.value}", time.time())
         writer.end(reason.value)
         unrestored = limits.restore(link, prepared, time.time, time.sleep) if link.connected(time.time()) else []
         assert link.profile is not None
@@ -296,6 +312,7 @@ def run(
             "unsigned_rejected": link.unsigned_rejected,
             "recording_stopped_low_disk": recorder.stopped_low_disk,
         }
+        recorder.document("flight/counters", json.dumps(summary, default=str))
         (out_dir / "companion.json").write_text(json.dumps(summary, indent=1) + "\n")
         return reason, summary
     finally:

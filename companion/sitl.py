@@ -24,7 +24,7 @@ from typing import Any
 from companion import autopilot_sitl
 from companion.fault_injection import FaultSchedule, Relay, TcpRelay, UdpRelay, relay_for
 from companion.flight.autopilots import AutopilotKind
-from companion.flight.metrics import summarize
+from companion.flight.metrics import companion_fields, summarize
 from companion.model import bus
 from companion.model.faults import FaultKind, FaultSpec
 from companion.model.mission import Mission
@@ -355,10 +355,7 @@ def score(mission: Mission, truth_path: Path, out: Path, autopilot: str) -> tupl
     truth = [json.loads(line) for line in truth_path.read_text().splitlines()] if truth_path.exists() else []
     companion = json.loads(comp_path.read_text()) if comp_path.exists() else {"exit": "crashed"}
     summary = summarize(mission, truth, companion)
-    summary["autopilot"] = companion.get("autopilot", autopilot)
-    summary["autopilot_limits"] = companion.get("autopilot_limits")
-    summary["mavlink_signing"] = companion.get("mavlink_signing", False)
-    summary["unsigned_rejected"] = companion.get("unsigned_rejected", 0)
+    summary.update(companion_fields(companion, autopilot))
     world_path = truth_path.with_name("world.json")
     if world_path.exists():
         summary["world"] = json.loads(world_path.read_text())

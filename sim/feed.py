@@ -118,6 +118,7 @@ class WorldFeed:
         rec, wall = self.recorder, self.wall()
         rec.time(wall - self.epoch_s, wall)
         rec.points("world/truth/uav", v.position_m, (0, 90, 200), radius=1.5)
+        rec.values("world/truth/uav", velocity_m_s=np.asarray(v.velocity_m_s, dtype=float), t_s=np.array([t_s]))
         for node, p in zip(self.mission.nodes, self.world.node_positions_m(t_s), strict=True):
             rec.points(f"world/truth/node/{node.id}", p, (148, 0, 211), radius=5.0, labels=[node.id])
         for jam, p in zip(self.mission.jammers, self.world.jammer_positions_m(t_s), strict=True):

@@ -112,3 +112,14 @@ def summarize(mission: Mission, truth: list[dict], companion: dict) -> dict[str,
     delivered = all(out["bits_collected"][n.id] >= n.data_bits - 1e-6 for n in mission.nodes)
     out["completed"] = bool(companion.get("completed")) and delivered
     return out
+
+
+def companion_fields(companion: dict[str, Any], autopilot: str | None = None) -> dict[str, Any]:
+    """summary.json's fields that only the companion knows: the autopilot it flew (``autopilot`` if it never
+    said), the limits it set and restored, MAVLink signing and the unsigned messages it dropped."""
+    return {
+        "autopilot": companion.get("autopilot", autopilot),
+        "autopilot_limits": companion.get("autopilot_limits"),
+        "mavlink_signing": companion.get("mavlink_signing", False),
+        "unsigned_rejected": companion.get("unsigned_rejected", 0),
+    }

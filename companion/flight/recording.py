@@ -13,6 +13,9 @@ process saves its own ``.rrd`` and the viewer merges files of one recording id
 - ``series/<name>``: rate and remaining data per node, speed, altitude, energy,
   replan latency
 - ``events``: mode changes, replans, rejected reports, failsafes
+- ``mission/file`` (the mission TOML), ``flight/settings`` and ``flight/counters`` (JSON, static) and
+  ``flight/markers`` (mission start, mission complete, exit): what ``corridor report`` rebuilds a
+  flight's summary from, with the simulator's ``world/truth/uav`` (position, ``velocity_m_s``)
 """
 
 from __future__ import annotations
@@ -170,6 +173,20 @@ class Recorder:
 
     def event(self, text: str, level: str = "INFO") -> None:
         self.rec.log("events", self.rr.TextLog(text, level=level))
+
+    def values(self, entity: str, **values: np.ndarray) -> None:
+        """Named arrays beside an entity's archetype (e.g. the true velocity, m/s ENU, at the true position)."""
+        self.rec.log(entity, self.rr.AnyValues(**values))
+
+    def document(self, entity: str, text: str) -> None:
+        """A static text (the mission file, the flight's settings, its final counters) for post-flight analysis."""
+        self.rec.log(entity, self.rr.TextDocument(text), static=True)
+
+    def marker(self, text: str, wall_s: float, mission_s: float) -> None:
+        """A flight milestone on ``flight/markers`` (``mission start``, ``mission complete``, ``exit <reason>``),
+        stamped at the instant it happened (UNIX ``wall_s``) rather than when it is logged."""
+        self.time(mission_s, wall_s)
+        self.rec.log("flight/markers", self.rr.TextLog(text))
 
     def corridor(self, node_id: str, boundary_m: np.ndarray) -> None:
         if len(boundary_m) >= 3:
