@@ -289,6 +289,20 @@ def cmd_eval(args: argparse.Namespace) -> int:
     )
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from companion import sitl
+    from sim import recorded  # the figures are the evaluator's: imported by this subcommand only
+
+    out = Path(args.out)
+    try:
+        summary = recorded.report(Path(args.run), out)
+    except recorded.RecordingError as exc:
+        print(f"corridor: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print(f"corridor report: {sitl.outcome(summary)}; wrote {out / 'summary.json'} and figures", flush=True)
+    return EXIT_OK
+
+
 def cmd_reliability(args: argparse.Namespace) -> int:
     from companion import reliability
 
@@ -480,6 +494,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="fault injection: on SIGUSR1, every report is 40 m off for this many seconds",
     )
     w.set_defaults(func=cmd_world)
+
+    rp = sub.add_parser(
+        "report",
+        help="post-flight: a flight's summary.json and figures rebuilt from its Rerun recordings alone",
+    )
+    rp.add_argument("run", help="a run directory (its *.rrd: companion.rrd and sim.rrd) or one .rrd file")
+    rp.add_argument("--out", required=True, help="directory for summary.json and the figures")
+    rp.set_defaults(func=cmd_report)
 
     t = sub.add_parser("sitl", help="simulator + companion as separate processes over real Zenoh and MAVLink")
     t.add_argument("mission")

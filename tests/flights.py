@@ -145,6 +145,39 @@ def check_recordings(out: Path, summary: dict) -> None:
         assert sim.get(entity, 0) > 0, entity
 
 
+def check_report(out: Path, summary: dict, scratch: Path) -> dict:
+    """``corridor report`` on the flight's .rrd files alone (copied to ``scratch``, nothing else) agrees with
+    summary.json: the same completion, mission time within 0.1 s, data within 0.1 %, and the flight's limits."""
+    import shutil
+
+    alone = scratch / "recordings"
+    alone.mkdir(parents=True)
+    for rrd in out.glob("*.rrd"):
+        shutil.copy(rrd, alone / rrd.name)
+    report = scratch / "report"
+    run = subprocess.run(
+        [sys.executable, "-m", "companion.cli", "report", str(alone), "--out", str(report)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
+    rebuilt = json.loads((report / "summary.json").read_text())
+    assert rebuilt["completed"] == summary["completed"] and rebuilt["exit"] == summary["exit"]
+    assert abs(rebuilt["mission_time_s"] - summary["mission_time_s"]) <= 0.1
+    for node, bits in summary["bits_collected"].items():
+        assert abs(rebuilt["bits_collected"][node] - bits) <= 1e-3 * max(bits, 1.0), node
+    # from 10 Hz recorded truth against 50 Hz truth.jsonl
+    assert abs(rebuilt["min_obstacle_clearance_m"] - summary["min_obstacle_clearance_m"]) <= 0.5
+    assert abs(rebuilt["max_speed_m_s"] - summary["max_speed_m_s"]) <= 0.02 * summary["max_speed_m_s"]
+    assert rebuilt["altitude_range_m"] == pytest.approx(summary["altitude_range_m"], abs=0.5)
+    assert rebuilt["replans"] == summary["replans"] and rebuilt["planner"] == summary["planner"]
+    for fig in ("fig4_7_paths.png", "fig5_remaining_data.png", "fig6_rate.png", "fig9_speed.png"):
+        assert (report / fig).stat().st_size > 10_000, fig
+    return rebuilt
+
+
 def wait_mission_time(out: Path, mission_time_s: float, timeout_s: float = 400.0, name: str = "reference") -> bool:
     """Block until the companion's Zenoh status says the mission has run ``mission_time_s``."""
     import zenoh

@@ -16,7 +16,7 @@ import uuid
 from pathlib import Path
 
 import pytest
-from flights import check_flight, check_recordings
+from flights import check_flight, check_recordings, check_report
 
 pytestmark = [pytest.mark.container, pytest.mark.slow]
 ROOT = Path(__file__).resolve().parents[1]
@@ -58,3 +58,4 @@ def test_compose_flies_the_reference_mission(tmp_path: Path) -> None:
     assert summary["replans"] >= 10
     assert json.loads((out / "companion.json").read_text())["exit"] == "completed"
     check_recordings(out, summary)
+    check_report(out, summary, tmp_path)

@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import pytest
 from conftest import MISSIONS
-from flights import check_flight, check_recordings, run_sitl
+from flights import check_flight, check_recordings, check_report, run_sitl
 
 from companion.model import bus
 from companion.model.mission import Mission
@@ -56,6 +58,22 @@ def test_sitl_reference_mission_completes(tmp_path: Path) -> None:
     oracle = make_planner("cfc-sca-fast", mission).plan(PlanRequest.initial(mission, oracle=True))
     assert summary["mission_time_s"] <= 1.5 * oracle.mission_time_s
     check_recordings(out, summary)
+    check_report(out, summary, tmp_path)
+
+
+def test_report_refuses_what_is_not_a_recording(tmp_path: Path) -> None:
+    bogus = tmp_path / "flight.rrd"
+    bogus.write_bytes(b"not a recording")
+    for target in (bogus, tmp_path / "empty"):
+        (tmp_path / "empty").mkdir(exist_ok=True)
+        run = subprocess.run(
+            [sys.executable, "-m", "companion.cli", "report", str(target), "--out", str(tmp_path / "r")],
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+        assert run.returncode == 2, run.stderr
+        assert run.stderr.count("\n") == 1 and str(target) in run.stderr
 
 
 def hostile(out: Path) -> None:
