@@ -289,6 +289,26 @@ def cmd_eval(args: argparse.Namespace) -> int:
     )
 
 
+def cmd_preflight(args: argparse.Namespace) -> int:
+    from companion import preflight
+    from companion.model.mission import MissionError
+
+    if args.mission is None:
+        raise MissionError("preflight: no mission file (give MISSION or set CORRIDOR_MISSION)")
+    mission = _mission(args.mission)
+    print(f"corridor preflight: {mission.name} ({args.mission}), autopilot on {args.mavlink}", flush=True)
+    ok = preflight.run(
+        mission,
+        args.mavlink,
+        args.zenoh,
+        Path(args.out),
+        args.listen_s,
+        args.time_limit_s,
+        lambda text: print(text, flush=True),
+    )
+    return EXIT_OK if ok else EXIT_FAILED
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from companion import sitl
     from sim import recorded  # the figures are the evaluator's: imported by this subcommand only
@@ -494,6 +514,24 @@ def build_parser() -> argparse.ArgumentParser:
         help="fault injection: on SIGUSR1, every report is 40 m off for this many seconds",
     )
     w.set_defaults(func=cmd_world)
+
+    pf = sub.add_parser(
+        "preflight",
+        help="connect to the autopilot and the sensing network and print a go/no-go table (exit 0 only on go)",
+    )
+    pf.add_argument("mission", nargs="?", default=_env("MISSION"), help="mission file [env CORRIDOR_MISSION]")
+    pf.add_argument(
+        "--mavlink", default=_env("MAVLINK", "udpin:0.0.0.0:14540"), help="pymavlink URL [env CORRIDOR_MAVLINK]"
+    )
+    pf.add_argument(
+        "--zenoh",
+        default=_env("ZENOH"),
+        help="the companion's Zenoh config (default: the hub it would be, tcp/127.0.0.1:7447) [env CORRIDOR_ZENOH]",
+    )
+    pf.add_argument("--out", default=_env("OUT", "runs/companion"), help="where the flight will record (disk check)")
+    pf.add_argument("--listen-s", type=float, default=5.0, help="how long to listen (default 5 s)")
+    pf.add_argument("--time-limit-s", type=float, default=600.0, help="the flight's time limit (disk check)")
+    pf.set_defaults(func=cmd_preflight)
 
     rp = sub.add_parser(
         "report",

@@ -113,6 +113,8 @@ DEFAULT_PARAMS = {
     "RTL_RETURN_ALT": 30.0,  # return at least this high above home
     "GF_ACTION": 2.0,  # on a geofence breach: 0 none, 1 warning, 2 hold, 3 return, 4 terminate, 5 land
     "GF_PREDICT": 1.0,  # act on where the vehicle would stop braking now, not where it is
+    "GF_MAX_HOR_DIST": 0.0,  # breach beyond this horizontal distance from home, m (0: off)
+    "GF_MAX_VER_DIST": 0.0,  # breach above this height over home, m (0: off)
 }
 
 
@@ -369,12 +371,16 @@ class Autopilot:
 
     def _check_fence(self) -> None:
         """GF_ACTION on a breach of the uploaded geofence (once per breach)."""
-        if self.fence.empty or not self.in_air:
+        max_hor, max_ver = self.params["GF_MAX_HOR_DIST"], self.params["GF_MAX_VER_DIST"]
+        if (self.fence.empty and max_hor <= 0 and max_ver <= 0) or not self.in_air:
             return
         p, v = self.state.position_m, self.state.velocity_m_s
         if self.params["GF_PREDICT"] >= 1.0:
             p = p + v * float(np.linalg.norm(v)) / (2.0 * self.params["MPC_ACC_HOR_MAX"])
-        breached = self.fence.breached(p)
+        from_home = p - self.home_m
+        breached = (not self.fence.empty and self.fence.breached(p)) or bool(
+            (max_hor > 0 and np.hypot(from_home[0], from_home[1]) > max_hor) or (max_ver > 0 and from_home[2] > max_ver)
+        )
         if breached and not self.fence_breached:
             action = int(self.params["GF_ACTION"])
             self._say(Severity.CRITICAL, "Geofence violated")

@@ -35,7 +35,8 @@ def test_compose_flies_the_reference_mission(tmp_path: Path) -> None:
     runs.mkdir()
     runs.chmod(0o777)  # the image runs as uid 1000
     project = f"corridor-test-{uuid.uuid4().hex[:8]}"
-    env = {**os.environ, "CORRIDOR_RUNS": str(runs), "CORRIDOR_RECORDING_ID": project}
+    # MAVLink on 14640, not PX4 instance 0's 14540 (the PX4 preflight test's)
+    env = {**os.environ, "CORRIDOR_RUNS": str(runs), "CORRIDOR_RECORDING_ID": project, "CORRIDOR_MAVLINK_PORT": "14640"}
     try:
         run = _compose(
             project,

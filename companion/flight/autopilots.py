@@ -78,6 +78,28 @@ class RequiredParam:
     why: str
 
 
+@dataclass(frozen=True)
+class FenceParams:
+    """The autopilot's own geofence and offboard-loss parameters, which can fight a plan (``corridor preflight``).
+
+    The fence acts when ``enable`` (if the autopilot has one) is non-zero and ``action`` is not one of
+    ``passive_actions`` (none, warn/report only); ``horizontal_m`` (radius from home) and ``vertical_m`` (height
+    above home) are off at 0. ``offboard_loss_s``: how long the setpoint stream may pause before the autopilot
+    leaves the external mode."""
+
+    action: str
+    passive_actions: frozenset[float]
+    horizontal_m: str
+    vertical_m: str
+    enable: str | None = None
+    offboard_loss_s: str | None = None
+
+    def names(self) -> tuple[str, ...]:
+        return tuple(
+            n for n in (self.enable, self.action, self.horizontal_m, self.vertical_m, self.offboard_loss_s) if n
+        )
+
+
 @runtime_checkable
 class AutopilotProfile(Protocol):
     """The plug-in boundary between the loop and an autopilot."""
@@ -99,6 +121,8 @@ class AutopilotProfile(Protocol):
     setpoint_frame: int
     setpoint_mask: int
     limit_params: tuple[LimitParam, ...]
+    #: Its geofence and offboard-loss parameters.
+    fence: FenceParams
     #: What the autopilot does when the setpoint stream stops (for logs and docs).
     on_setpoint_loss: str
 
@@ -165,6 +189,10 @@ class Px4Profile:
         LimitParam("MPC_ACC_HOR_MAX", Limit.HORIZONTAL_ACCEL),
         LimitParam("MPC_TILTMAX_AIR", Limit.TILT),
     )
+    # GF_ACTION: 0 none, 1 warning, 2 hold, 3 return, 4 terminate, 5 land
+    fence: FenceParams = FenceParams(
+        "GF_ACTION", frozenset({0.0, 1.0}), "GF_MAX_HOR_DIST", "GF_MAX_VER_DIST", offboard_loss_s="COM_OF_LOSS_T"
+    )
     on_setpoint_loss: str = (
         "leaves Offboard after COM_OF_LOSS_T (1 s) for COM_OBL_RC_ACT (5 Hold, 4 Land, 3 Return, from link_loss)"
     )
@@ -230,6 +258,10 @@ class ArduPilotProfile:
         LimitParam("WPNAV_SPEED_DN", Limit.DESCENT_SPEED, 0.01),
         LimitParam("WPNAV_ACCEL", Limit.HORIZONTAL_ACCEL, 0.01),
         LimitParam("ANGLE_MAX", Limit.TILT, 0.01),
+    )
+    # FENCE_ACTION: 0 report only, 1 RTL or land, 2 land, 3 SmartRTL, 4 brake, 5 SmartRTL or land
+    fence: FenceParams = FenceParams(
+        "FENCE_ACTION", frozenset({0.0}), "FENCE_RADIUS", "FENCE_ALT_MAX", enable="FENCE_ENABLE"
     )
     on_setpoint_loss: str = (
         "stays in Guided; after GUID_TIMEOUT (set to 1 s by the companion) it zeroes the velocity and "

@@ -121,7 +121,9 @@ class Prepared:
     notes: list[str]
 
 
-class _Driver:
+class Driver:
+    """Reads and sets parameters through a link, polling it on the clock passed in (also corridor preflight's)."""
+
     def __init__(self, link: object, clock: Callable[[], float], sleep: Callable[[float], None]) -> None:
         self.link, self.clock, self.sleep = link, clock, sleep
 
@@ -134,7 +136,9 @@ class _Driver:
             self.sleep(0.01)
         return False
 
-    def read(self, names: list[str], timeout_s: float = 6.0) -> dict[str, float]:
+    def read(self, names: list[str], timeout_s: float = 6.0, required: bool = True) -> dict[str, float]:
+        """The parameters' values; a name that gets no answer raises :class:`LimitsRefused`, or with
+        ``required=False`` is left out."""
         link = self.link
         out: dict[str, float] = {}
         for name in names:
@@ -144,7 +148,9 @@ class _Driver:
                     out[name] = link.params[name]  # type: ignore[attr-defined]
                     break
             else:
-                raise LimitsRefused(f"the autopilot does not answer for parameter {name}")
+                if required:
+                    raise LimitsRefused(f"the autopilot does not answer for parameter {name}")
+                log.warning("the autopilot does not answer for parameter %s", name)
         return out
 
     def set(self, name: str, value: float, param_type: int, timeout_s: float = 6.0) -> float:
@@ -170,7 +176,7 @@ def prepare(
     timeout_s: float = 30.0,
 ) -> Prepared:
     """Wait for the autopilot, read its limits and apply the mission's policy. Raises :class:`LimitsRefused`."""
-    d = _Driver(link, clock, sleep)
+    d = Driver(link, clock, sleep)
     url = link.url  # type: ignore[attr-defined]
     start = clock()
     while not d.wait(lambda: link.profile is not None and link.connected(clock()), 5.0):  # type: ignore[attr-defined]
@@ -219,7 +225,7 @@ def prepare(
 
 def restore(link: object, prepared: Prepared, clock: Callable[[], float], sleep: Callable[[float], None]) -> list[str]:
     """Put back the parameters :func:`prepare` changed; returns those that could not be restored."""
-    d = _Driver(link, clock, sleep)
+    d = Driver(link, clock, sleep)
     failed = []
     for name, (value, param_type) in prepared.restore.items():
         try:

@@ -114,6 +114,7 @@ class VehicleLink:
         self.foreign_heartbeats = 0
         self._next_streams = -math.inf
         self.on_position: Any = None  # called with (position_m, velocity_m_s, now_s) on every sample
+        self.on_message: Any = None  # called with (msg, now_s) on every message received (corridor preflight)
         self.signing_key = signing_key  # MAVLink 2 signing: sign all, accept only signed messages
         self.unsigned_rejected = 0
         self._next_persist = -math.inf
@@ -158,6 +159,8 @@ class VehicleLink:
             if msg is None:
                 break
             try:
+                if self.on_message is not None:
+                    self.on_message(msg, now_s)
                 self._handle(msg, now_s)
             except (ValueError, TypeError, AttributeError, OverflowError) as exc:
                 self.bad_messages += 1
