@@ -202,7 +202,9 @@ def test_preflight_against_px4_sitl(tmp_path: Path) -> None:
     assert "px4 1.16" in table["autopilot"], out
     assert table["COM_OBL_RC_ACT"].startswith("WARN") and "would fight the plan" in table["COM_OBL_RC_ACT"], out
     assert table["home"].startswith("GO"), out  # PX4's home is the mission's start
-    assert table["link"].startswith("GO"), out  # hundreds of messages a second, next to no loss
+    # hundreds of messages a second; PX4 SIH skips some when its send buffer is full on a loaded machine (0.5–12 %
+    # here): GO or WARN, never NO-GO
+    assert not table["link"].startswith("NO-GO") and int(table["link"].split()[2]) >= 100, out
     for name in ("GF_ACTION", "GF_MAX_HOR_DIST", "GF_MAX_VER_DIST", "COM_OF_LOSS_T", "link", "GPS"):
         assert name in table, (name, out)
     # nobody publishes reports here: no-go for that reason, and the exit code says so
