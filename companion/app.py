@@ -19,7 +19,7 @@ from companion.flight.autopilots import AutopilotKind
 from companion.flight.ingest import Inbox, Ingest
 from companion.flight.link import VehicleLink
 from companion.flight.loop import ExitReason, FlightLoop, LoopConfig, Resume
-from companion.flight.recording import MIN_FREE_BYTES, Recorder
+from companion.flight.recording import JAMMER_COLOR, MIN_FREE_BYTES, PLAN_COLOR, Recorder, node_color
 from companion.model import bus
 from companion.model.faults import FaultSpec
 from companion.model.mission import Mission
@@ -59,9 +59,12 @@ class Sink:
         self.track_sigma_peak_m = 0.0  # the largest 1σ of any track's prediction in flight
         self._statustexts_seen = 0
         self._marked: set[str] = set()  # the flight/markers already logged
+        self.mission_start_s: float | None = None  # UNIX time of the first plan: the ``mission`` timeline's zero
+        self._cleared: set[str] = set()  # corridors whose node's data is in, taken out of the view
 
     def _time(self, now: float) -> None:
-        self.rec.time(now - self.epoch_s, now)
+        start = self.mission_start_s
+        self.rec.time(now - self.epoch_s, now, now - start if start is not None else None)
 
     def on_position(self, position_m: np.ndarray, velocity_m_s: np.ndarray, now: float) -> None:
         self._time(now)
@@ -95,11 +98,19 @@ class Sink:
         self.rec.scalar("speed_m_s", self._speed)
         self.rec.scalar("altitude_m", self._altitude)
         self.rec.scalar("energy", self._energy)
+        u = self.mission.uav
+        self.rec.scalar("speed_limit_m_s", u.max_speed_m_s)
+        self.rec.scalar("altitude_min_m", u.min_alt_m)
+        self.rec.scalar("altitude_max_m", u.max_alt_m)
+        self.rec.scalar("r_min_bps", self.mission.radio.min_rate_bps)
         for node, remaining in zip(self.mission.nodes, self.ingest.remaining_bits(), strict=True):
             self.rec.scalar(f"remaining_bits/{node.id}", remaining)
             self.rec.scalar(f"rate_bps/{node.id}", self.ingest.rate_bps[node.id])
+            if remaining <= 0 and node.id not in self._cleared:  # its data is in: its corridor no longer matters
+                self._cleared.add(node.id)
+                self.rec.clear(f"world/corridor/{node.id}")
         for key, position in self.ingest.last_report_m.items():
-            color = (255, 165, 0) if key.startswith("node") else (220, 20, 60)
+            color = (255, 235, 59) if key.startswith("node") else (255, 138, 101)  # reports: lighter than truth
             self.rec.points(f"world/reports/{key}", position, color, radius=4.0)
         for key, track in self.ingest.tracks.items():
             self.rec.points(f"world/tracks/{key}", track.position_m, (255, 255, 255), radius=2.0)
@@ -126,24 +137,30 @@ class Sink:
 
     def _plan(self, plan: Any, req: Any) -> None:
         traj = plan.trajectory
-        self.rec.line("world/plan", traj.position_m, (255, 215, 0))
+        self.rec.line("world/plan", traj.position_m, PLAN_COLOR)
         self.rec.line("world/initial_path", plan.initial_path_m, (160, 160, 160))
         t = req.t0_s + traj.t_s[:: max(1, traj.slots // 50)]
         nodes, jams = req.node_positions_m(t), req.jammer_positions_m(t)
         for i, node in enumerate(self.mission.nodes):
-            self.rec.line(f"world/predictions/node/{node.id}", nodes[:, i, :], (255, 140, 0))
+            self.rec.line(f"world/predictions/node/{node.id}", nodes[:, i, :], node_color(i))
         for j, jam in enumerate(self.mission.jammers):
-            self.rec.line(f"world/predictions/jammer/{jam.id}", jams[:, j, :], (200, 0, 0))
+            self.rec.line(f"world/predictions/jammer/{jam.id}", jams[:, j, :], JAMMER_COLOR)
         altitude = float(traj.position_m[0, 2])
         for i, node in enumerate(self.mission.nodes):
-            if req.remaining_bits[i] > 0:
+            if req.remaining_bits[i] > 0 and node.id not in self._cleared:
                 self.rec.corridor(node.id, boundary_at_altitude(req, i, altitude, req.t0_s))
         self.publish(bus.uav_key(self.mission.name, UAV_ID, "plan"), plan.to_json(self.mission))
 
     def mark(self, text: str, wall_s: float | None) -> None:
         if wall_s is not None and text not in self._marked:
             self._marked.add(text)
-            self.rec.marker(text, wall_s, wall_s - self.epoch_s)
+            if text == "mission start":
+                self.mission_start_s = wall_s
+            start = self.mission_start_s
+            self.rec.marker(text, wall_s, wall_s - self.epoch_s, wall_s - start if start is not None else None)
+            if text == "mission complete":  # what guided the flight is stale now
+                for entity in ("world/plan", "world/initial_path", "world/corridor", "world/predictions"):
+                    self.rec.clear(entity)
 
     def _status(self, loop: FlightLoop, now: float) -> None:
         self.mark("mission start", loop.stats.mission_start_s)

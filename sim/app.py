@@ -18,7 +18,7 @@ from companion.model import bus
 from companion.model.mission import Mission
 from companion.model.signing import SigningKey
 from sim.autopilot import Autopilot
-from sim.feed import VehicleSample, WorldFeed, open_recorder, zenoh_publish
+from sim.feed import VehicleSample, WorldFeed, follow_companion, open_recorder, zenoh_publish
 from sim.mavlink_server import Link, MavlinkServer
 
 log = logging.getLogger(__name__)
@@ -71,6 +71,7 @@ class Simulator:
         recorder = open_recorder(self.rerun_out, self.recording_id, self.mission)
         feed = WorldFeed(self.mission, publish, recorder, self.epoch_s, keep_truth=self.truth_out is not None)
         self.feed = feed
+        follow_companion(session, feed)
         t0 = time.monotonic()
         sim_t = 0.0
         next_truth_flush_s = TRUTH_FLUSH_S

@@ -32,7 +32,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from companion.flight.autopilots import profile_for_heartbeat
 from companion.model import bus, frames
 from companion.model.mission import Mission
-from sim.feed import VehicleSample, WorldFeed, open_recorder, zenoh_publish
+from sim.feed import VehicleSample, WorldFeed, follow_companion, open_recorder, zenoh_publish
 
 log = logging.getLogger(__name__)
 
@@ -172,6 +172,7 @@ class ExternalWorld:
         feed = self.feed = WorldFeed(
             self.mission, publish, recorder, self.epoch_s, keep_truth=self.truth_out is not None
         )
+        follow_companion(session, feed)
         log.info("world up: vehicle telemetry on %s", self.vehicle_url)
         world_t0: float | None = None
         waiting_logged = False

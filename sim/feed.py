@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.flight.recording import JAMMER_COLOR, node_color
 from companion.model import bus
 from companion.model.mission import Mission
 from sim.world import build
@@ -63,6 +64,8 @@ class WorldFeed:
         self.world, self.sensing, self.radio = build(mission)
         self.truth: list[dict[str, Any]] = []
         self._truth_written = 0  # rows of self.truth already in the truth file (append_truth)
+        #: UNIX time of the companion's mission start (from its status on Zenoh): the ``mission`` timeline's zero
+        self.mission_start_wall_s: float | None = None
         self._slot_s = mission.planner.slot_s
         self._report_s = 1.0 / mission.sensing.report_rate_hz
         self._next_slot, self._next_report, self._next_truth, self._next_log = self._slot_s, 0.0, 0.0, 0.0
@@ -116,15 +119,27 @@ class WorldFeed:
 
     def _log_truth(self, t_s: float, v: VehicleSample) -> None:
         rec, wall = self.recorder, self.wall()
-        rec.time(wall - self.epoch_s, wall)
+        start = self.mission_start_wall_s
+        rec.time(wall - self.epoch_s, wall, wall - start if start is not None else None)
         rec.points("world/truth/uav", v.position_m, (0, 90, 200), radius=1.5)
         rec.values("world/truth/uav", velocity_m_s=np.asarray(v.velocity_m_s, dtype=float), t_s=np.array([t_s]))
-        for node, p in zip(self.mission.nodes, self.world.node_positions_m(t_s), strict=True):
-            rec.points(f"world/truth/node/{node.id}", p, (148, 0, 211), radius=5.0, labels=[node.id])
+        for k, (node, p) in enumerate(zip(self.mission.nodes, self.world.node_positions_m(t_s), strict=True)):
+            rec.points(f"world/truth/node/{node.id}", p, node_color(k), radius=5.0, labels=[node.id])
         for jam, p in zip(self.mission.jammers, self.world.jammer_positions_m(t_s), strict=True):
-            rec.points(f"world/truth/jammer/{jam.id}", p, (178, 34, 34), radius=5.0, labels=[jam.id])
+            rec.points(f"world/truth/jammer/{jam.id}", p, JAMMER_COLOR, radius=5.0, labels=[jam.id])
         for node, bits in zip(self.mission.nodes, self.radio.received_bits, strict=True):
             rec.scalar(f"truth_bits_received/{node.id}", float(bits))
+
+    def on_companion_status(self, status: dict[str, Any]) -> None:
+        """The companion's status (``uav/<id>/status``): its mission time dates the mission start."""
+        mission_s, stamp_s = status.get("mission_time_s"), status.get("stamp_s")
+        if (
+            self.mission_start_wall_s is None
+            and isinstance(mission_s, int | float)
+            and isinstance(stamp_s, int | float)
+        ):
+            if mission_s > 0.0:
+                self.mission_start_wall_s = float(stamp_s) - float(mission_s)
 
     def append_truth(self, path: Path) -> None:
         """Append the truth rows not yet written to ``path`` (JSON lines), so that a reader on the same disk (the
@@ -144,6 +159,21 @@ class WorldFeed:
         self.append_truth(path)
         counters = {"reports_published": self.reports_published, "reports_corrupted": self.sensing.burst_reports}
         path.with_name("world.json").write_text(json.dumps(counters, indent=1) + "\n")
+
+
+def follow_companion(session: Any, feed: WorldFeed) -> Any:
+    """Subscribe ``feed`` to the companion's status (every UAV of the mission); returns the subscriber."""
+
+    def on_status(sample: Any) -> None:
+        try:
+            status = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            log.debug("unreadable companion status on %s", sample.key_expr)
+            return
+        if isinstance(status, dict):
+            feed.on_companion_status(status)
+
+    return session.declare_subscriber(bus.uav_key(feed.mission.name, "*", "status"), on_status)
 
 
 def zenoh_publish(session: Any) -> Callable[[str, dict], None]:

@@ -82,13 +82,13 @@ def read(files: list[Path]) -> Recorded:
         except Exception as exc:  # rerun raises its own (Rust-side) errors for a torn or foreign file
             raise RecordingError(f"{path}: not a readable Rerun recording ({exc})") from exc
         for chunk in chunks:
-            _add(out, str(chunk.entity_path), chunk.to_record_batch())
+            _add(out, str(chunk.entity_path), chunk.to_record_batch(), set(chunk.timeline_names))
     for rows in out.rows.values():
         rows.sort(key=lambda r: -np.inf if np.isnan(r[0]) else r[0])
     return out
 
 
-def _add(out: Recorded, entity: str, batch: Any) -> None:
+def _add(out: Recorded, entity: str, batch: Any, timelines: set[str]) -> None:
     import pyarrow as pa
 
     names = batch.schema.names
@@ -97,7 +97,7 @@ def _add(out: Recorded, entity: str, batch: Any) -> None:
     else:
         wall = np.full(batch.num_rows, np.nan)
     for k, name in enumerate(names):
-        if name in _INDEX_COLUMNS:
+        if name in _INDEX_COLUMNS or name in timelines:
             continue
         for w, value in zip(wall, batch.column(k).to_pylist(), strict=True):
             if value is not None:

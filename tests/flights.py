@@ -113,7 +113,7 @@ def check_recordings(out: Path, summary: dict) -> None:
             timelines |= set(chunk.timeline_names)
         entities[name] = rows
     assert len(ids) == 1  # one recording id for the flight
-    assert {"sim", "wall"} <= timelines
+    assert {"sim", "wall", "mission"} <= timelines  # the viewer opens on mission time
     comp = entities["companion.rrd"]
     for entity in (
         "/world/obstacles/o1",

@@ -45,19 +45,40 @@ class _Stopped:
         return lambda *args, **kwargs: None
 
 
+#: Colours, chosen to stay apart on the viewer's dark background (RGB).
+UAV_COLOR = (30, 144, 255)
+PLAN_COLOR = (255, 215, 0)
+NODE_COLORS = ((0, 229, 255), (118, 255, 3), (255, 64, 129), (255, 171, 64), (179, 136, 255))
+JAMMER_COLOR = (255, 82, 82)
+LIMIT_COLOR = (255, 255, 255)
+
+
+def node_color(k: int) -> tuple[int, int, int]:
+    return NODE_COLORS[k % len(NODE_COLORS)]
+
+
 def blueprint() -> Any:
+    """The viewer's layout: the 3-D world beside one time-series panel per quantity and unit, on mission time."""
     import rerun.blueprint as rrb
+
+    def series(name: str, *entities: str) -> Any:
+        return rrb.TimeSeriesView(name=name, origin="/series", contents=[f"+ /series/{e}" for e in entities])
 
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial3DView(name="world", origin="/world"),
             rrb.Vertical(
-                rrb.TimeSeriesView(name="series", origin="/series"),
+                series("data (bit): remaining, received", "remaining_bits/**", "truth_bits_received/**"),
+                series("rate (bit/s) and r_min", "rate_bps/**", "r_min_bps"),
+                series("speed (m/s) and its limit", "speed_m_s", "speed_limit_m_s"),
+                series("altitude (m) and its band", "altitude_m", "altitude_min_m", "altitude_max_m"),
+                series("replan latency (ms)", "replan_ms"),
                 rrb.TextLogView(name="events", origin="/events"),
-                row_shares=[2, 1],
+                row_shares=[2, 2, 2, 2, 1, 1],
             ),
             column_shares=[3, 2],
         ),
+        rrb.TimePanel(timeline="mission"),
         collapse_panels=True,
     )
 
@@ -113,12 +134,16 @@ class Recorder:
             self.rec = _Stopped()
             self.stopped_low_disk = True
 
-    def time(self, mission_s: float, wall_s: float) -> None:
+    def time(self, mission_s: float, wall_s: float, since_start_s: float | None = None) -> None:
+        """Stamp what follows: ``sim`` (s since the process's epoch), ``wall`` (UNIX s) and, once the mission has
+        started (its first plan), ``mission`` (s since then, the timeline the viewer opens on)."""
         if self._ticks % DISK_CHECK_EVERY == 0 and not self.stopped_low_disk:
             self._check_disk()
         self._ticks += 1
         self.rec.set_time("sim", duration=max(mission_s, 0.0))
         self.rec.set_time("wall", timestamp=wall_s)
+        if since_start_s is not None:
+            self.rec.set_time("mission", duration=since_start_s)
 
     # ------------------------------------------------------------- geometry
     def mission(self, mission: Mission) -> None:
@@ -132,6 +157,7 @@ class Recorder:
         (x0, y0), (x1, y1) = u.geofence_m
         fence = [[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0], [x0, y0, 0]]
         self.rec.log("world/mission/geofence", rr.LineStrips3D([fence], colors=[[200, 200, 200]]), static=True)
+        self._series_styles(mission)
         for ob in mission.obstacles:
             self.rec.log(
                 f"world/obstacles/{ob.id}",
@@ -144,6 +170,32 @@ class Recorder:
                 ),
                 static=True,
             )
+
+    def _series_styles(self, mission: Mission) -> None:
+        """A name and a colour per series, so that lines of one panel stay apart and say what they are."""
+        styles: dict[str, tuple[tuple[int, int, int], str, float]] = {
+            "r_min_bps": (LIMIT_COLOR, "r_min (demodulation threshold)", 1.0),
+            "speed_m_s": (UAV_COLOR, "speed", 2.0),
+            "speed_limit_m_s": (LIMIT_COLOR, "speed limit", 1.0),
+            "altitude_m": (UAV_COLOR, "altitude", 2.0),
+            "altitude_min_m": (LIMIT_COLOR, "floor", 1.0),
+            "altitude_max_m": (LIMIT_COLOR, "ceiling", 1.0),
+            "replan_ms": (PLAN_COLOR, "replan latency", 1.5),
+        }
+        for k, node in enumerate(mission.nodes):
+            styles[f"remaining_bits/{node.id}"] = (node_color(k), f"{node.id} remaining (companion)", 2.0)
+            light = tuple(c + (255 - c) * 3 // 5 for c in node_color(k))  # the same hue, paler: the truth
+            styles[f"truth_bits_received/{node.id}"] = (light, f"{node.id} received (truth)", 1.0)
+            styles[f"rate_bps/{node.id}"] = (node_color(k), f"{node.id} rate", 1.5)
+        for name, (color, label, width) in styles.items():
+            self.rec.log(
+                f"series/{name}", self.rr.SeriesLines(colors=[color], names=[label], widths=[width]), static=True
+            )
+
+    def clear(self, entity: str) -> None:
+        """Take an entity (and its children) out of the view from now on: a corridor whose data is in, the plan
+        after completion."""
+        self.rec.log(entity, self.rr.Clear(recursive=True))
 
     def points(
         self,
@@ -161,11 +213,11 @@ class Recorder:
 
     # ------------------------------------------------------------------- UAV
     def uav_pose(self, position_m: np.ndarray) -> None:
-        self.rec.log("world/uav/pose", self.rr.Points3D([position_m], radii=2.0, colors=[[30, 144, 255]]))
+        self.rec.log("world/uav/pose", self.rr.Points3D([position_m], radii=2.0, colors=[UAV_COLOR]))
         if not self._path_flown or np.linalg.norm(position_m - self._path_flown[-1]) > 2.0:
+            # the path so far, re-logged at every 2 m: it ends at the vehicle (about 1.5 MB for a 1 km flight)
             self._path_flown.append(np.asarray(position_m, dtype=float).copy())
-            if len(self._path_flown) % 25 == 0:
-                self.line("world/uav/path", np.array(self._path_flown), (30, 144, 255))
+            self.line("world/uav/path", np.array(self._path_flown), UAV_COLOR)
 
     def scalar(self, name: str, value: float) -> None:
         if math.isfinite(value):
@@ -182,10 +234,10 @@ class Recorder:
         """A static text (the mission file, the flight's settings, its final counters) for post-flight analysis."""
         self.rec.log(entity, self.rr.TextDocument(text), static=True)
 
-    def marker(self, text: str, wall_s: float, mission_s: float) -> None:
+    def marker(self, text: str, wall_s: float, mission_s: float, since_start_s: float | None = None) -> None:
         """A flight milestone on ``flight/markers`` (``mission start``, ``mission complete``, ``exit <reason>``),
         stamped at the instant it happened (UNIX ``wall_s``) rather than when it is logged."""
-        self.time(mission_s, wall_s)
+        self.time(mission_s, wall_s, since_start_s)
         self.rec.log("flight/markers", self.rr.TextLog(text))
 
     def corridor(self, node_id: str, boundary_m: np.ndarray) -> None:
