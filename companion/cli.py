@@ -323,6 +323,85 @@ def cmd_report(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_campaign(args: argparse.Namespace) -> int:
+    from companion.flight.executor import Latency
+    from companion.planning.planners import PLANNERS, PlannerError
+    from sim import campaign  # flies the simulator in-process: imported by this subcommand only
+    from sim.pool import default_workers
+
+    planners = [p.strip() for p in args.planners.split(",") if p.strip()]
+    unknown = [p for p in planners if p not in PLANNERS]
+    if unknown or not planners:
+        raise PlannerError(f"unknown planner {unknown[0] if unknown else ''!r} (expected one of {', '.join(PLANNERS)})")
+    out = Path(args.out)
+    command = "corridor " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["campaign"] else "corridor campaign random"
+    workers = default_workers() if args.workers is None else args.workers
+    results = campaign.run_random(
+        args.missions, args.seed, out, planners, workers, args.scheduler, Latency(args.latency)
+    )
+    aggregated = json.loads((out / "aggregate.json").read_text())
+    if args.docs:
+        campaign.write_docs(results, aggregated, Path(args.docs), command)
+    for planner, a in aggregated["planners"].items():
+        rate = a["success_rate"]
+        print(
+            f"{planner:<14} feasible {a['feasible']}/{a['missions']}, completed {a['completed_feasible']}"
+            + (
+                f" ({rate:.1%}, 95 % CI {a['success_ci95'][0]:.1%}–{a['success_ci95'][1]:.1%})"
+                if rate is not None
+                else ""
+            )
+            + f", incursions {a['incursions']}, limit violations {a['limit_violations']}, failures {len(a['failures'])}"
+        )
+    print(f"wrote {out / 'results.json'}" + (f" and {args.docs}" if args.docs else ""))
+    return EXIT_OK
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+
+
+def cmd_perception(args: argparse.Namespace) -> int:
+    from companion.flight.executor import Latency
+    from companion.planning.planners import PLANNERS, PlannerError
+    from sim import perception  # flies the simulator in-process: imported by this subcommand only
+    from sim.pool import default_workers
+
+    if args.planner not in PLANNERS:
+        raise PlannerError(f"unknown planner {args.planner!r} (expected one of {', '.join(PLANNERS)})")
+    for path in args.missions:
+        _mission(path)  # validate before flying anything
+    out = Path(args.out)
+    command = "corridor " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["campaign"] else "corridor campaign perception"
+    workers = default_workers() if args.workers is None else args.workers
+    results = perception.run(
+        [Path(m) for m in args.missions],
+        out,
+        args.seeds,
+        args.planner,
+        args.sigmas,
+        args.dropouts,
+        args.rates,
+        workers,
+        args.scheduler,
+        Latency(args.latency),
+    )
+    aggregated = json.loads((out / "aggregate.json").read_text())
+    if args.docs:
+        perception.write_docs(results, aggregated, Path(args.docs), command)
+    for c in aggregated["cells"]:
+        pen = c["time_penalty_mean"]
+        print(
+            f"rate {c['rate_hz']:g} Hz  σ {c['sigma_m']:>4g} m  dropout {c['dropout']:<4g}  "
+            f"completed {c['completed']}/{c['flights']}  penalty " + (f"{pen:+.1%}" if pen is not None else "–")
+        )
+    print(f"wrote {out / 'results.json'}" + (f" and {args.docs}" if args.docs else ""))
+    return EXIT_OK
+
+
 def cmd_reliability(args: argparse.Namespace) -> int:
     from companion import reliability
 
@@ -514,6 +593,39 @@ def build_parser() -> argparse.ArgumentParser:
         help="fault injection: on SIGUSR1, every report is 40 m off for this many seconds",
     )
     w.set_defaults(func=cmd_world)
+
+    cp = sub.add_parser("campaign", help="campaigns of flights through the evaluator's flight loop")
+    csub = cp.add_subparsers(dest="campaign", required=True)
+    cr = csub.add_parser(
+        "random",
+        help="Monte Carlo over missions drawn from sim/montecarlo.py's distribution, screened for feasibility, "
+        "flown in parallel; interrupt and run again to resume",
+    )
+    cr.add_argument("--missions", type=_positive_int, required=True, help="how many missions to draw")
+    cr.add_argument("--seed", type=int, default=0, help="the campaign's seed (mission k: SeedSequence([seed, k]))")
+    cr.add_argument("--out", required=True, help="campaign folder: missions/, runs/, results.json, aggregate.json")
+    cr.add_argument("--planners", default="cfc-sca-fast", help="comma-separated (default cfc-sca-fast)")
+    cr.add_argument("--workers", type=_positive_int, default=None, help="local worker processes (default: all cores)")
+    cr.add_argument("--scheduler", default=None, help="a Dask scheduler address, or 'local'")
+    cr.add_argument("--latency", default="measured", choices=("measured", "deterministic"))
+    cr.add_argument("--docs", default=None, help="also write the Markdown report here (figures beside it)")
+    cr.set_defaults(func=cmd_campaign)
+    cq = csub.add_parser(
+        "perception",
+        help="fly missions again with noisier, sparser and slower position reports (a sweep); resumable",
+    )
+    cq.add_argument("missions", nargs="+", help="mission files")
+    cq.add_argument("--out", required=True, help="sweep folder: missions/ (every variant), runs/, results.json")
+    cq.add_argument("--seeds", type=_positive_int, default=3, help="seeds per cell (default 3)")
+    cq.add_argument("--sigmas", type=_floats, default=(2.0, 5.0, 10.0, 20.0, 50.0), help="report noise σ, m")
+    cq.add_argument("--dropouts", type=_floats, default=(0.0, 0.25, 0.5, 0.75), help="report dropout fractions")
+    cq.add_argument("--rates", type=_floats, default=(), help="report rates, Hz (default: each mission's own)")
+    cq.add_argument("--planner", default="cfc-sca-fast")
+    cq.add_argument("--workers", type=_positive_int, default=None, help="local worker processes (default: all cores)")
+    cq.add_argument("--scheduler", default=None, help="a Dask scheduler address, or 'local'")
+    cq.add_argument("--latency", default="measured", choices=("measured", "deterministic"))
+    cq.add_argument("--docs", default=None, help="also write the Markdown report here (figures beside it)")
+    cq.set_defaults(func=cmd_perception)
 
     pf = sub.add_parser(
         "preflight",

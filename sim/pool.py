@@ -72,14 +72,17 @@ def run_flights(
     scheduler: str | None = None,
     progress: Progress | None = None,
     connect_timeout_s: float = 10.0,
+    on_result: Callable[[int, Run], None] | None = None,
 ) -> list[Run]:
     """Fly every flight; returns the runs in the order of ``flights``.
 
     ``workers`` ≤ 1 and no scheduler: one after the other in this process.
     ``scheduler``: a Dask scheduler address, or ``local`` for a LocalCluster of ``workers``.
+    ``on_result(k, run)`` is called as each flight ends (in the order they end), so that a campaign can keep
+    what is done when it is interrupted.
     """
     if scheduler:
-        return _dask(flights, workers, scheduler, progress, connect_timeout_s)
+        return _dask(flights, workers, scheduler, progress, connect_timeout_s, on_result)
     if workers <= 1 or len(flights) <= 1:
         out = []
         t0 = time.perf_counter()
@@ -87,16 +90,24 @@ def run_flights(
             if progress:
                 progress(k, len(flights), f.label, time.perf_counter() - t0)
             out.append(fly_one(f))
+            if on_result:
+                on_result(k, out[-1])
         if progress:
             progress(len(flights), len(flights), "done", time.perf_counter() - t0)
         return out
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=min(workers, len(flights)), mp_context=ctx) as pool:
         futures = {pool.submit(fly_one, f): k for k, f in enumerate(flights)}
-        return _gather(futures, flights, progress, as_completed(futures))
+        return _gather(futures, flights, progress, as_completed(futures), on_result)
 
 
-def _gather(futures: dict[Any, int], flights: list[Flight], progress: Progress | None, done: Iterable) -> list[Run]:
+def _gather(
+    futures: dict[Any, int],
+    flights: list[Flight],
+    progress: Progress | None,
+    done: Iterable,
+    on_result: Callable[[int, Run], None] | None = None,
+) -> list[Run]:
     results: list[Run | None] = [None] * len(flights)
     t0 = time.perf_counter()
     if progress:
@@ -104,6 +115,8 @@ def _gather(futures: dict[Any, int], flights: list[Flight], progress: Progress |
     for n, fut in enumerate(done, start=1):
         k = futures[fut]
         results[k] = fut.result()
+        if on_result:
+            on_result(k, results[k])
         if progress:
             progress(n, len(flights), flights[k].label, time.perf_counter() - t0)
     assert all(r is not None for r in results)
@@ -111,7 +124,12 @@ def _gather(futures: dict[Any, int], flights: list[Flight], progress: Progress |
 
 
 def _dask(
-    flights: list[Flight], workers: int, scheduler: str, progress: Progress | None, timeout_s: float
+    flights: list[Flight],
+    workers: int,
+    scheduler: str,
+    progress: Progress | None,
+    timeout_s: float,
+    on_result: Callable[[int, Run], None] | None = None,
 ) -> list[Run]:
     try:
         from distributed import Client, LocalCluster
@@ -134,7 +152,7 @@ def _dask(
     try:
         futs: list[Future] = client.map(fly_one, flights, pure=False)
         index = {f: k for k, f in enumerate(futs)}
-        return _gather(index, flights, progress, dask_completed(futs))
+        return _gather(index, flights, progress, dask_completed(futs), on_result)
     finally:
         client.close()
         if cluster is not None:

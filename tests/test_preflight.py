@@ -25,6 +25,7 @@ from companion.model.frames import enu_to_geodetic
 from companion.model.mission import Mission
 from companion.preflight import Observation, Status, assess, go
 from companion.sitl import free_port
+from sim.missionfile import dumps
 
 REFERENCE = MISSIONS / "reference.toml"
 SIM = [sys.executable, "-m", "companion.cli", "sim"]
@@ -141,7 +142,7 @@ def test_preflight_against_the_simulator(tmp_path: Path) -> None:
         data = tomllib.loads(REFERENCE.read_text())
         data["origin"]["lat_deg"] += 5000.0 / 111_195.0
         moved = tmp_path / "moved.toml"
-        moved.write_text(_toml(data))
+        moved.write_text(dumps(data))
         run = preflight(moved, f"udpin:127.0.0.1:{port}", hub, tmp_path)
         assert run.returncode == 1, run.stdout + run.stderr
         home = next(line for line in run.stdout.splitlines() if " home " in line)
@@ -151,35 +152,6 @@ def test_preflight_against_the_simulator(tmp_path: Path) -> None:
     finally:
         sim.terminate()
         sim.wait(20)
-
-
-def _toml(data: dict) -> str:
-    """A small TOML writer for mission dicts (tables of scalars and lists; arrays of tables)."""
-
-    def value(v) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, list):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        return repr(v)
-
-    lines = [f"{k} = {value(v)}" for k, v in data.items() if not isinstance(v, dict | list) or _plain_list(v)]
-    for k, v in data.items():
-        if isinstance(v, dict):
-            lines += [f"[{k}]"] + [f"{kk} = {value(vv)}" for kk, vv in v.items()]
-        elif isinstance(v, list) and not _plain_list(v):
-            for item in v:
-                lines += [f"[[{k}]]"] + [f"{kk} = {value(vv)}" for kk, vv in item.items() if not isinstance(vv, dict)]
-                for kk, vv in item.items():
-                    if isinstance(vv, dict):
-                        lines += [f"[{k}.{kk}]"] + [f"{a} = {value(b)}" for a, b in vv.items()]
-    return "\n".join(lines) + "\n"
-
-
-def _plain_list(v) -> bool:
-    return isinstance(v, list) and not any(isinstance(x, dict) for x in v)
 
 
 @pytest.mark.autopilot

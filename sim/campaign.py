@@ -1,0 +1,325 @@
+"""``corridor campaign random``: Monte Carlo over drawn missions, through the evaluator's one flight loop.
+
+Layout of ``DIR``:
+
+- ``missions/<name>.toml``: every drawn mission (:mod:`sim.montecarlo`), re-flyable alone
+  with ``corridor eval DIR/missions/<name>.toml``;
+- ``screen.json``: the feasibility screen's verdict per mission (:mod:`sim.screen`);
+- ``runs/<name>--<planner>.json``: each flight's row, written as it ends, so an
+  interrupted campaign resumes without flying it again;
+- ``results.json``: the evaluator's format (``{"mission", "latency", "runs": [...]}``),
+  each row the summary.json fields plus ``mission_file`` (relative to DIR) and
+  ``feasible`` (true, or the screen's reason);
+- ``aggregate.json``: :func:`aggregate`'s figures, from which the report is written.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.flight.executor import Latency
+from companion.model.mission import Mission
+from sim import montecarlo, screen
+from sim.evaluate import Run
+from sim.missionfile import dumps
+from sim.pool import Flight, bar, run_flights
+
+log = logging.getLogger(__name__)
+
+#: The evaluator's mission time limit (sim.evaluate.fly), s: the screen judges against the same one.
+TIME_LIMIT_S = 300.0
+#: What counts as a limit violation in the flown truth: the plans are checked exactly elsewhere
+#: (tests/checks.py); the vehicle's controller tracks them within these allowances.
+SPEED_ALLOWANCE, ACCEL_ALLOWANCE, ALTITUDE_ALLOWANCE_M = 1.05, 1.25, 0.5
+#: z for a two-sided 95 % interval.
+Z95 = 1.959964
+
+
+def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion (fractions)."""
+    if n == 0:
+        return (math.nan, math.nan)
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def draw_missions(out: Path, n: int, seed: int) -> list[tuple[Path, Mission]]:
+    """Draw (or find, identical) the campaign's missions in ``out/missions``."""
+    folder = out / "missions"
+    folder.mkdir(parents=True, exist_ok=True)
+    missions = []
+    for k in range(n):
+        data = montecarlo.draw(seed, k)
+        path = folder / f"{data['name']}.toml"
+        text = dumps(data)
+        if not path.exists() or path.read_text(encoding="utf-8") != text:
+            path.write_text(text, encoding="utf-8")
+        missions.append((path, Mission.from_file(path)))
+    return missions
+
+
+def screened(out: Path, missions: list[tuple[Path, Mission]]) -> dict[str, bool | str]:
+    """The screen's verdict per mission name, kept in ``out/screen.json``."""
+    path = out / "screen.json"
+    known: dict[str, bool | str] = json.loads(path.read_text()) if path.exists() else {}
+    for _, mission in missions:
+        if mission.name not in known:
+            known[mission.name] = screen.screen(mission, TIME_LIMIT_S)
+    path.write_text(json.dumps(known, indent=1) + "\n")
+    return known
+
+
+def violations(mission: Mission, s: dict[str, Any]) -> list[str]:
+    """The flown truth's limit violations (with the allowances above), and obstacle incursions."""
+    u, out = mission.uav, []
+    if s.get("max_speed_m_s") is not None and s["max_speed_m_s"] > u.max_speed_m_s * SPEED_ALLOWANCE:
+        out.append(f"speed {s['max_speed_m_s']:.1f} m/s")
+    if s.get("max_accel_m_s2") is not None and s["max_accel_m_s2"] > u.max_accel_m_s2 * ACCEL_ALLOWANCE:
+        out.append(f"acceleration {s['max_accel_m_s2']:.1f} m/s²")
+    lo, hi = s.get("altitude_range_m") or (u.min_alt_m, u.max_alt_m)
+    if lo < u.min_alt_m - ALTITUDE_ALLOWANCE_M or hi > u.max_alt_m + ALTITUDE_ALLOWANCE_M:
+        out.append(f"altitude {lo:.1f}–{hi:.1f} m")
+    if s.get("geofence_ok") is False:
+        out.append("geofence")
+    return out
+
+
+def _row(out: Path, path: Path, mission: Mission, feasible: bool | str, run: Run) -> dict[str, Any]:
+    s = run.summary
+    row = {
+        "planner": run.planner,
+        "seed": run.seed,
+        "mission_file": str(path.relative_to(out)),
+        "feasible": feasible,
+        **s,
+    }
+    row["incursion"] = s.get("min_obstacle_clearance_m") is not None and s["min_obstacle_clearance_m"] < 0.0
+    row["limit_violations"] = violations(mission, s)
+    return row
+
+
+def run_random(
+    n: int,
+    seed: int,
+    out: Path,
+    planners: list[str],
+    workers: int = 1,
+    scheduler: str | None = None,
+    latency: Latency = Latency.MEASURED,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Draw, screen and fly the campaign (resuming what ``out/runs`` holds); returns results.json's dict."""
+    missions = draw_missions(out, n, seed)
+    verdicts = screened(out, missions)
+    runs_dir = out / "runs"
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    todo: list[tuple[Path, Mission, str]] = []
+    for path, mission in missions:
+        for planner in planners:
+            if not (runs_dir / f"{mission.name}--{planner}.json").exists():
+                todo.append((path, mission, planner))
+    if len(todo) < n * len(planners):
+        log.info("resuming: %d of %d flights already flown", n * len(planners) - len(todo), n * len(planners))
+    flights = [Flight(m, p, m.seed, latency, f"{m.name} {p}") for _, m, p in todo]
+
+    def keep(k: int, run: Run) -> None:
+        path, mission, planner = todo[k]
+        row = _row(out, path, mission, verdicts[mission.name], run)
+        target = runs_dir / f"{mission.name}--{planner}.json"
+        tmp = target.with_suffix(".tmp")
+        tmp.write_text(json.dumps(row) + "\n")
+        tmp.replace(target)  # a row is there whole or not at all
+
+    if flights:
+        run_flights(flights, workers, scheduler, bar if progress else None, on_result=keep)
+    rows = []
+    for _, mission in missions:
+        for planner in planners:
+            rows.append(json.loads((runs_dir / f"{mission.name}--{planner}.json").read_text()))
+    results = {
+        "mission": f"random campaign: {n} missions, seed {seed}",
+        "latency": latency.value,
+        "campaign": {"kind": "random", "missions": n, "seed": seed, "planners": planners, "time_limit_s": TIME_LIMIT_S},
+        "runs": rows,
+    }
+    (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+    aggregated = aggregate(results)
+    (out / "aggregate.json").write_text(json.dumps(aggregated, indent=1) + "\n")
+    return results
+
+
+def aggregate(results: dict[str, Any]) -> dict[str, Any]:
+    """Per planner: the success rate of feasible missions (Wilson 95 %), incursions, limit violations, the time
+    ratios' distribution, and every failure with its mission file and reason; computed from the rows alone."""
+    rows = results["runs"]
+    by: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        by.setdefault(r["planner"], []).append(r)
+    oracle = {r["mission_file"]: r for r in by.get("oracle", []) if r.get("completed")}
+    out: dict[str, Any] = {"latency": results.get("latency"), "planners": {}}
+    for planner, rs in by.items():
+        feasible = [r for r in rs if r["feasible"] is True]
+        done = [r for r in feasible if r.get("completed")]
+        lo, hi = wilson(len(done), len(feasible))
+        ratios = [r["mission_time_s"] / r["lower_bound_s"] for r in done if r.get("mission_time_s")]
+        vs_oracle = [
+            r["mission_time_s"] / oracle[r["mission_file"]]["mission_time_s"]
+            for r in done
+            if r["mission_file"] in oracle and r.get("mission_time_s")
+        ]
+
+        def quantiles(xs: list[float]) -> dict[str, float] | None:
+            if not xs:
+                return None
+            a = np.asarray(xs)
+            return {q: float(np.percentile(a, p)) for q, p in (("p10", 10), ("p50", 50), ("p90", 90))} | {
+                "max": float(a.max()),
+                "n": len(xs),
+            }
+
+        out["planners"][planner] = {
+            "missions": len(rs),
+            "feasible": len(feasible),
+            "infeasible": len(rs) - len(feasible),
+            "completed_feasible": len(done),
+            "completed_infeasible": sum(1 for r in rs if r["feasible"] is not True and r.get("completed")),
+            "success_rate": len(done) / len(feasible) if feasible else None,
+            "success_ci95": [lo, hi],
+            "incursions": sum(1 for r in rs if r.get("incursion")),
+            "limit_violations": sum(1 for r in rs if r.get("limit_violations")),
+            "time_ratio_lower_bound": quantiles(ratios),
+            "time_ratio_oracle": quantiles(vs_oracle),
+            "ratios": ratios,
+            "failures": [
+                {
+                    "mission_file": r["mission_file"],
+                    "exit": r.get("exit"),
+                    "reason": r.get("infeasible") or r.get("exit"),
+                    "bits_short": {
+                        k: round(r["bits_required"][k] - v, 1)
+                        for k, v in (r.get("bits_collected") or {}).items()
+                        if r["bits_required"][k] - v > 1e-6
+                    },
+                }
+                for r in feasible
+                if not r.get("completed")
+            ],
+            "infeasible_list": [
+                {"mission_file": r["mission_file"], "reason": r["feasible"]} for r in rs if r["feasible"] is not True
+            ],
+            "violation_list": [
+                {"mission_file": r["mission_file"], "what": r["limit_violations"]}
+                for r in rs
+                if r.get("limit_violations")
+            ],
+        }
+    return out
+
+
+def _verdict(ok: bool) -> str:
+    return "met" if ok else "**not met**"
+
+
+def write_docs(results: dict[str, Any], aggregated: dict[str, Any], md_path: Path, command: str) -> None:
+    """The Markdown report and its figure (time ratios), every comparison computed from ``aggregated``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    md_path.parent.mkdir(parents=True, exist_ok=True)
+    fig_dir = md_path.parent / "figures" / "montecarlo"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    camp = results["campaign"]
+    lines = [
+        "# Monte Carlo reliability: random missions",
+        "",
+        f"Generated by `{command}` (latency mode `{results.get('latency')}`: each flight through the evaluator's "
+        "flight loop, the companion's own, on a virtual clock). Missions are drawn from the distribution in "
+        "`sim/montecarlo.py`; each is in the campaign folder's `missions/`, re-flyable alone with `corridor eval`. "
+        f"{camp['missions']} missions, seed {camp['seed']}, time limit {camp['time_limit_s']:.0f} s. "
+        "A mission the independent screen (`sim/screen.py`) finds infeasible is counted apart, never as a success.",
+        "",
+        "| planner | missions | feasible | completed (feasible) | success rate | 95 % CI | incursions "
+        "| limit violations | time / lower bound p50 · p90 · max | time / oracle p50 · p90 |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for planner, a in aggregated["planners"].items():
+        rate = a["success_rate"]
+        tr, to = a["time_ratio_lower_bound"], a["time_ratio_oracle"]
+        lines.append(
+            f"| {planner} | {a['missions']} | {a['feasible']} | {a['completed_feasible']} | "
+            + (f"{rate:.1%}" if rate is not None else "–")
+            + f" | {a['success_ci95'][0]:.1%}–{a['success_ci95'][1]:.1%} | {a['incursions']} | "
+            + f"{a['limit_violations']} | "
+            + (f"{tr['p50']:.2f} · {tr['p90']:.2f} · {tr['max']:.2f}" if tr else "–")
+            + " | "
+            + (f"{to['p50']:.3f} · {to['p90']:.3f}" if to else "–")
+            + " |"
+        )
+    lines += ["", "## Against the goals", ""]
+    for planner, a in aggregated["planners"].items():
+        rate = a["success_rate"]
+        if rate is None:
+            lines.append(f"- {planner}: no feasible mission.")
+            continue
+        lines.append(
+            f"- {planner}: {a['completed_feasible']} of {a['feasible']} feasible missions completed ({rate:.1%}, "
+            f"95 % CI {a['success_ci95'][0]:.1%}–{a['success_ci95'][1]:.1%}); the goal of ≥ 99 % is "
+            f"{_verdict(rate >= 0.99)} on the point estimate and {_verdict(a['success_ci95'][0] >= 0.99)} at the "
+            f"interval's lower end. Incursions: {a['incursions']} (goal 0: {_verdict(a['incursions'] == 0)}). "
+            f"Limit violations: {a['limit_violations']} (goal 0: {_verdict(a['limit_violations'] == 0)}). "
+            f"Campaign size: {a['missions']} missions (goal ≥ 200: {_verdict(a['missions'] >= 200)})."
+        )
+    lines += [
+        "",
+        f"Limit violations count the flown truth beyond {SPEED_ALLOWANCE:g}× the speed limit, {ACCEL_ALLOWANCE:g}× "
+        f"the acceleration limit or {ALTITUDE_ALLOWANCE_M:g} m outside the altitude band, or outside the geofence "
+        "(the plans themselves are checked exactly by tests/checks.py); an incursion is any truth sample inside an "
+        "obstacle's safety distance.",
+        "",
+    ]
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    for planner, a in aggregated["planners"].items():
+        if a["ratios"]:
+            ax.hist(a["ratios"], bins=30, alpha=0.6, label=planner)
+    ax.set_xlabel("mission time / kinematic lower bound")
+    ax.set_ylabel("completed missions")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig_path = fig_dir / "time_ratios.png"
+    fig.savefig(fig_path, dpi=110)
+    plt.close(fig)
+    lines += [
+        f"![time ratios]({fig_path.relative_to(md_path.parent)})",
+        "",
+        "## Failures (feasible, not completed)",
+        "",
+    ]
+    any_failure = False
+    for planner, a in aggregated["planners"].items():
+        for f in a["failures"]:
+            any_failure = True
+            short = ", ".join(f"{k} {v / 1e3:.1f} kbit" for k, v in f["bits_short"].items()) or "–"
+            lines.append(f"- {planner}: `{f['mission_file']}`: {f['reason']} (data short: {short})")
+    if not any_failure:
+        lines.append("None.")
+    lines += ["", "## Infeasible by the screen", ""]
+    seen = set()
+    for a in aggregated["planners"].values():
+        for f in a["infeasible_list"]:
+            if f["mission_file"] not in seen:
+                seen.add(f["mission_file"])
+                lines.append(f"- `{f['mission_file']}`: {f['reason']}")
+    if not seen:
+        lines.append("None.")
+    md_path.write_text("\n".join(lines) + "\n", encoding="utf-8")

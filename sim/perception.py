@@ -1,0 +1,255 @@
+"""``corridor campaign perception``: how much the flight suffers when the positions it is fed are poor.
+
+Each mission is flown again with its ``[sensing]`` changed: report position noise
+σ (m), report dropout (the fraction of reports lost) and report rate (Hz), several
+seeds each, through the evaluator's flight loop. Every variant is written as a
+mission file (``DIR/missions/<mission>--s<σ>-d<dropout>-r<rate>.toml``) so that a
+failure can be re-flown alone; each flight's row is kept as it ends
+(``DIR/runs/``), so an interrupted sweep resumes. A cell's time penalty is the
+mean, over its completed flights, of the mission time against the same mission,
+rate and seed at the sweep's cleanest cell (smallest σ, no dropout).
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.flight.executor import Latency
+from companion.model.mission import Mission
+from sim.campaign import violations, wilson
+from sim.evaluate import Run
+from sim.missionfile import dumps
+from sim.pool import Flight, bar, run_flights
+
+SIGMAS_M = (2.0, 5.0, 10.0, 20.0, 50.0)
+DROPOUTS = (0.0, 0.25, 0.5, 0.75)
+
+
+def _tag(sigma_m: float, dropout: float, rate_hz: float) -> str:
+    return f"s{sigma_m:g}-d{dropout:g}-r{rate_hz:g}"
+
+
+def variants(
+    sources: list[Path], out: Path, sigmas: tuple[float, ...], dropouts: tuple[float, ...], rates: tuple[float, ...]
+) -> list[tuple[Path, Mission, dict[str, float]]]:
+    """Every mission × σ × dropout × rate, written to ``out/missions``; ``rates`` empty: each mission's own."""
+    folder = out / "missions"
+    folder.mkdir(parents=True, exist_ok=True)
+    found = []
+    for src in sources:
+        data = tomllib.loads(src.read_text(encoding="utf-8"))
+        own_rate = float(data.get("sensing", {}).get("report_rate_hz", 2.0))
+        for rate in rates or (own_rate,):
+            for sigma in sigmas:
+                for dropout in dropouts:
+                    variant = json.loads(json.dumps(data))
+                    variant["sensing"] = {
+                        **variant.get("sensing", {}),
+                        "position_noise_m": float(sigma),
+                        "dropout": float(dropout),
+                        "report_rate_hz": float(rate),
+                    }
+                    path = folder / f"{data['name']}--{_tag(sigma, dropout, rate)}.toml"
+                    text = dumps(variant)
+                    if not path.exists() or path.read_text(encoding="utf-8") != text:
+                        path.write_text(text, encoding="utf-8")
+                    cell = {"sigma_m": float(sigma), "dropout": float(dropout), "rate_hz": float(rate)}
+                    found.append((path, Mission.from_file(path), cell))
+    return found
+
+
+def run(
+    sources: list[Path],
+    out: Path,
+    seeds: int,
+    planner: str = "cfc-sca-fast",
+    sigmas: tuple[float, ...] = SIGMAS_M,
+    dropouts: tuple[float, ...] = DROPOUTS,
+    rates: tuple[float, ...] = (),
+    workers: int = 1,
+    scheduler: str | None = None,
+    latency: Latency = Latency.MEASURED,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Fly the sweep (resuming ``out/runs``); returns results.json's dict (also written, with aggregate.json)."""
+    cells = variants(sources, out, sigmas, dropouts, rates)
+    runs_dir = out / "runs"
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    jobs = [(path, m, cell, m.seed + s) for path, m, cell in cells for s in range(seeds)]
+
+    def target(path: Path, seed: int) -> Path:
+        return runs_dir / f"{path.stem}--seed{seed}.json"
+
+    todo = [j for j in jobs if not target(j[0], j[3]).exists()]
+
+    def keep(k: int, flown: Run) -> None:
+        path, mission, cell, seed = todo[k]
+        row = {
+            "planner": flown.planner,
+            "seed": seed,
+            "mission_file": str(path.relative_to(out)),
+            "source": mission.name,
+            **cell,
+            **flown.summary,
+            "incursion": (flown.summary.get("min_obstacle_clearance_m") or 0.0) < 0.0,
+            "limit_violations": violations(mission, flown.summary),
+        }
+        tmp = target(path, seed).with_suffix(".tmp")
+        tmp.write_text(json.dumps(row) + "\n")
+        tmp.replace(target(path, seed))
+
+    flights = [Flight(m, planner, seed, latency, f"{path.stem} seed {seed}") for path, m, _, seed in todo]
+    if flights:
+        run_flights(flights, workers, scheduler, bar if progress else None, on_result=keep)
+    rows = [json.loads(target(path, seed).read_text()) for path, _, _, seed in jobs]
+    results = {
+        "mission": "perception sweep: " + ", ".join(p.stem for p in sources),
+        "latency": latency.value,
+        "campaign": {
+            "kind": "perception",
+            "sources": [str(p) for p in sources],
+            "planner": planner,
+            "seeds": seeds,
+            "sigmas_m": list(sigmas),
+            "dropouts": list(dropouts),
+            "rates_hz": list(rates),
+        },
+        "runs": rows,
+    }
+    (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+    (out / "aggregate.json").write_text(json.dumps(aggregate(results), indent=1) + "\n")
+    return results
+
+
+def aggregate(results: dict[str, Any]) -> dict[str, Any]:
+    """Per (rate, σ, dropout) cell: flights, completed, success (Wilson 95 %), mean time penalty against the
+    cleanest cell of the same source mission, rate and seed, incursions and violations; from the rows alone."""
+    rows = results["runs"]
+    sigma0 = min(r["sigma_m"] for r in rows)
+    base = {
+        (r["source"], r["rate_hz"], r["seed"]): r["mission_time_s"]
+        for r in rows
+        if r["sigma_m"] == sigma0 and r["dropout"] == 0.0 and r.get("completed")
+    }
+    cells: dict[tuple[float, float, float], list[dict[str, Any]]] = {}
+    for r in rows:
+        cells.setdefault((r["rate_hz"], r["sigma_m"], r["dropout"]), []).append(r)
+    out = []
+    for (rate, sigma, dropout), rs in sorted(cells.items()):
+        done = [r for r in rs if r.get("completed")]
+        penalties = [
+            r["mission_time_s"] / base[(r["source"], r["rate_hz"], r["seed"])] - 1.0
+            for r in done
+            if (r["source"], r["rate_hz"], r["seed"]) in base
+        ]
+        lo, hi = wilson(len(done), len(rs))
+        out.append(
+            {
+                "rate_hz": rate,
+                "sigma_m": sigma,
+                "dropout": dropout,
+                "flights": len(rs),
+                "completed": len(done),
+                "success_rate": len(done) / len(rs),
+                "success_ci95": [lo, hi],
+                "time_penalty_mean": float(np.mean(penalties)) if penalties else None,
+                "time_penalty_max": float(np.max(penalties)) if penalties else None,
+                "incursions": sum(1 for r in rs if r.get("incursion")),
+                "limit_violations": sum(1 for r in rs if r.get("limit_violations")),
+                "failures": [
+                    {"mission_file": r["mission_file"], "seed": r["seed"], "exit": r.get("exit")}
+                    for r in rs
+                    if not r.get("completed")
+                ],
+            }
+        )
+    return {"baseline_sigma_m": sigma0, "cells": out}
+
+
+def write_docs(results: dict[str, Any], aggregated: dict[str, Any], md_path: Path, command: str) -> None:
+    """docs/perception.md: heat maps of success and time penalty over σ × dropout (one per report rate), the
+    cell table, the goal at σ = 20 m and 50 % dropout, every failure; each comparison computed from the cells."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig_dir = md_path.parent / "figures" / "perception"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    cells = aggregated["cells"]
+    camp = results["campaign"]
+    lines = [
+        "# Perception tolerance: noisy, lost and slow position reports",
+        "",
+        f"Generated by `{command}` (latency mode `{results.get('latency')}`; every flight through the evaluator's "
+        f"flight loop). Planner `{camp['planner']}`, {camp['seeds']} seed(s) per cell, missions: "
+        + ", ".join(f"`{s}`" for s in camp["sources"])
+        + ". The time penalty is against the same mission, rate and seed at "
+        f"σ = {aggregated['baseline_sigma_m']:g} m with no dropout.",
+        "",
+    ]
+    for rate in sorted({c["rate_hz"] for c in cells}):
+        sub = [c for c in cells if c["rate_hz"] == rate]
+        sigmas = sorted({c["sigma_m"] for c in sub})
+        drops = sorted({c["dropout"] for c in sub})
+        grid = {(c["sigma_m"], c["dropout"]): c for c in sub}
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+        for ax, key, title, fmt in (
+            (axes[0], "success_rate", "success rate", "{:.0%}"),
+            (axes[1], "time_penalty_mean", "mean time penalty", "{:+.0%}"),
+        ):
+            values = np.array(
+                [[np.nan if grid[(s, d)][key] is None else grid[(s, d)][key] for d in drops] for s in sigmas]
+            )
+            im = ax.imshow(values, cmap="viridis" if key == "success_rate" else "magma_r", aspect="auto")
+            ax.set_xticks(range(len(drops)), [f"{d:g}" for d in drops])
+            ax.set_yticks(range(len(sigmas)), [f"{s:g}" for s in sigmas])
+            ax.set_xlabel("report dropout")
+            ax.set_ylabel("report noise σ (m)")
+            ax.set_title(f"{title}, reports at {rate:g} Hz")
+            for i in range(len(sigmas)):
+                for j in range(len(drops)):
+                    if np.isfinite(values[i, j]):
+                        ax.text(j, i, fmt.format(values[i, j]), ha="center", va="center", color="w", fontsize=8)
+            fig.colorbar(im, ax=ax)
+        fig.tight_layout()
+        fig_path = fig_dir / f"heatmaps_r{rate:g}.png"
+        fig.savefig(fig_path, dpi=110)
+        plt.close(fig)
+        lines += [f"![success and penalty at {rate:g} Hz]({fig_path.relative_to(md_path.parent)})", ""]
+    lines += [
+        "| rate (Hz) | σ (m) | dropout | flights | completed | success | 95 % CI | mean penalty | max penalty "
+        "| incursions | violations |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in cells:
+        pen = c["time_penalty_mean"]
+        lines.append(
+            f"| {c['rate_hz']:g} | {c['sigma_m']:g} | {c['dropout']:g} | {c['flights']} | {c['completed']} | "
+            f"{c['success_rate']:.0%} | {c['success_ci95'][0]:.0%}–{c['success_ci95'][1]:.0%} | "
+            + (f"{pen:+.1%} | {c['time_penalty_max']:+.1%}" if pen is not None else "– | –")
+            + f" | {c['incursions']} | {c['limit_violations']} |"
+        )
+    lines += ["", "## The goal: σ = 20 m, 50 % dropout", ""]
+    goal = [c for c in cells if c["sigma_m"] == 20.0 and c["dropout"] == 0.5]
+    if not goal:
+        lines.append("This sweep has no σ = 20 m, 50 % dropout cell.")
+    for c in goal:
+        pen = c["time_penalty_mean"]
+        ok_s, ok_p = c["success_rate"] >= 0.99, pen is not None and pen <= 0.10
+        lines.append(
+            f"- reports at {c['rate_hz']:g} Hz: {c['completed']} of {c['flights']} flights completed "
+            f"({c['success_rate']:.0%}; goal ≥ 99 %: {'met' if ok_s else '**not met**'}); mean time penalty "
+            + (f"{pen:+.1%}" if pen is not None else "not measurable")
+            + f" (goal ≤ +10 %: {'met' if ok_p else '**not met**'})."
+        )
+    lines += ["", "## Failures", ""]
+    failures = [(c, f) for c in cells for f in c["failures"]]
+    lines += [f"- `{f['mission_file']}` seed {f['seed']}: {f['exit']}" for _, f in failures] or ["None."]
+    md_path.parent.mkdir(parents=True, exist_ok=True)
+    md_path.write_text("\n".join(lines) + "\n", encoding="utf-8")

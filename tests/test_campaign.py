@@ -1,0 +1,131 @@
+"""Monte Carlo campaigns: the mission generator, the independent feasibility screen, a small campaign through the
+evaluator's flight loop (its aggregate recomputed from its rows), and resuming an interrupted one."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import pytest
+from conftest import MISSIONS
+
+from companion.model.mission import Mission, MotionKind
+from sim import campaign, montecarlo
+from sim.missionfile import dumps
+from sim.screen import screen
+
+
+def test_wilson_known_answers() -> None:
+    lo, hi = campaign.wilson(10, 10)
+    assert lo == pytest.approx(0.7225, abs=1e-4) and hi == pytest.approx(1.0)
+    lo, hi = campaign.wilson(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
+    lo, hi = campaign.wilson(50, 100)
+    assert lo == pytest.approx(0.4038, abs=1e-4) and hi == pytest.approx(0.5962, abs=1e-4)
+
+
+def test_the_generator_is_deterministic_and_every_mission_validates(tmp_path: Path) -> None:
+    kinds: set[MotionKind] = set()
+    counts = {"nodes": set(), "jammers": set(), "obstacles": set()}
+    for k in range(120):
+        data = montecarlo.draw(5, k)
+        assert data == montecarlo.draw(5, k)  # per seed and index, whatever else is drawn
+        path = tmp_path / f"{k}.toml"
+        path.write_text(dumps(data))
+        assert tomllib.loads(path.read_text()) == data  # the written file is the drawn mission
+        m = Mission.from_file(path)  # validates
+        kinds |= {n.motion.kind for n in m.nodes} | {j.motion.kind for j in m.jammers}
+        counts["nodes"].add(len(m.nodes))
+        counts["jammers"].add(len(m.jammers))
+        counts["obstacles"].add(len(m.obstacles))
+        assert all(50.0 <= n.power_mw <= 1000.0 and 50e3 <= n.data_bits <= 500e3 for n in m.nodes)
+        (x0, y0), (x1, y1) = m.uav.geofence_m
+        for p in (m.uav.start_m, m.uav.end_m):
+            assert x0 <= p[0] <= x1 and y0 <= p[1] <= y1 and m.uav.min_alt_m <= p[2] <= m.uav.max_alt_m
+            for ob in m.obstacles:  # a path exists: no obstacle on the start or the end
+                assert (p[0] - ob.center_m[0]) ** 2 + (p[1] - ob.center_m[1]) ** 2 > (ob.radius_m + 10.0) ** 2
+    assert kinds == set(MotionKind)
+    assert counts == {"nodes": {1, 2, 3, 4, 5}, "jammers": {0, 1, 2, 3, 4}, "obstacles": {0, 1, 2, 3, 4, 5, 6}}
+    assert montecarlo.draw(5, 0) != montecarlo.draw(6, 0)
+
+
+def test_the_screen_labels_infeasible_missions_and_passes_the_reference() -> None:
+    assert screen(Mission.from_file(MISSIONS / "reference.toml"), 300.0) is True
+    jammed = screen(Mission.from_file(MISSIONS / "hard-jammed-node.toml"), 300.0)
+    assert isinstance(jammed, str) and "below r_min" in jammed and jammed.startswith("n1")
+    data = tomllib.loads((MISSIONS / "reference.toml").read_text())
+    data["nodes"][0]["data_bits"] = 5e9  # more than any rate can carry in 300 s
+    greedy = screen(Mission.from_dict(data), 300.0)
+    assert isinstance(greedy, str) and "needs 5000000 kbit" in greedy
+    data = tomllib.loads((MISSIONS / "reference.toml").read_text())
+    data["uav"]["end_m"] = [1000.0, 200.0, 60.0]
+    data["uav"]["max_speed_m_s"] = 2.0  # 1 km at 2 m/s: the lower bound alone exceeds the limit
+    slow = screen(Mission.from_dict(data), 300.0)
+    assert isinstance(slow, str) and "lower bound" in slow
+
+
+@pytest.mark.slow
+def test_a_small_campaign_and_its_aggregate(tmp_path: Path) -> None:
+    out = tmp_path / "campaign"
+    results = campaign.run_random(6, 2, out, ["cfc-sca-fast"], workers=2, progress=False)
+    rows = results["runs"]
+    assert len(rows) == 6 and json.loads((out / "results.json").read_text()) == results
+    for row in rows:  # every row re-flyable alone, with the screen's verdict
+        assert (out / row["mission_file"]).is_file() and (row["feasible"] is True or isinstance(row["feasible"], str))
+        assert Mission.from_file(out / row["mission_file"]).name == row["mission"]
+    agg = json.loads((out / "aggregate.json").read_text())["planners"]["cfc-sca-fast"]
+    feasible = [r for r in rows if r["feasible"] is True]
+    done = [r for r in feasible if r["completed"]]
+    assert agg["feasible"] == len(feasible) and agg["completed_feasible"] == len(done)
+    assert agg["success_rate"] == pytest.approx(len(done) / len(feasible))
+    assert agg["incursions"] == sum(
+        r["min_obstacle_clearance_m"] is not None and r["min_obstacle_clearance_m"] < 0 for r in rows
+    )
+    assert sorted(f["mission_file"] for f in agg["failures"]) == sorted(
+        r["mission_file"] for r in feasible if not r["completed"]
+    )
+    ratios = sorted(r["mission_time_s"] / r["lower_bound_s"] for r in done)
+    assert sorted(agg["ratios"]) == pytest.approx(ratios)
+    assert all(ratio >= 1.0 for ratio in ratios)  # nothing beats the kinematic lower bound
+    # interrupted: one flight's row lost; running again flies that one only
+    runs = sorted((out / "runs").glob("*.json"))
+    lost, kept = runs[0], runs[1:]
+    stamps = {p: p.stat().st_mtime_ns for p in kept}
+    lost.unlink()
+    again = campaign.run_random(6, 2, out, ["cfc-sca-fast"], workers=1, progress=False)
+    assert lost.exists() and all(p.stat().st_mtime_ns == stamps[p] for p in kept)
+    assert [r["mission_file"] for r in again["runs"]] == [r["mission_file"] for r in rows]
+    docs = tmp_path / "docs" / "mc.md"
+    campaign.write_docs(again, campaign.aggregate(again), docs, "corridor campaign random --missions 6 --seed 2")
+    text = docs.read_text()
+    assert f"{agg['completed_feasible']} of {agg['feasible']} feasible missions completed" in text
+    assert (docs.parent / "figures" / "montecarlo" / "time_ratios.png").stat().st_size > 5000
+
+
+@pytest.mark.slow
+def test_a_small_perception_sweep_and_its_cells(tmp_path: Path) -> None:
+    from sim import perception
+
+    out = tmp_path / "sweep"
+    results = perception.run(
+        [MISSIONS / "reference.toml"], out, 1, sigmas=(2.0, 20.0), dropouts=(0.0, 0.5), workers=2, progress=False
+    )
+    rows = results["runs"]
+    assert len(rows) == 4
+    for row in rows:  # each variant is a mission file with the sensing it was flown with
+        sensing = Mission.from_file(out / row["mission_file"]).sensing
+        assert (sensing.position_noise_m, sensing.dropout) == (row["sigma_m"], row["dropout"])
+    cells = {(c["sigma_m"], c["dropout"]): c for c in json.loads((out / "aggregate.json").read_text())["cells"]}
+    assert set(cells) == {(2.0, 0.0), (2.0, 0.5), (20.0, 0.0), (20.0, 0.5)}
+    base = next(r for r in rows if r["sigma_m"] == 2.0 and r["dropout"] == 0.0)
+    for (sigma, dropout), cell in cells.items():
+        (row,) = [r for r in rows if r["sigma_m"] == sigma and r["dropout"] == dropout]
+        assert cell["completed"] == int(bool(row["completed"])) and cell["flights"] == 1
+        if row["completed"] and base["completed"]:
+            assert cell["time_penalty_mean"] == pytest.approx(row["mission_time_s"] / base["mission_time_s"] - 1.0)
+    assert cells[(2.0, 0.0)]["time_penalty_mean"] in (0.0, None)
+    docs = tmp_path / "perception.md"
+    perception.write_docs(results, perception.aggregate(results), docs, "corridor campaign perception …")
+    assert "## The goal: σ = 20 m, 50 % dropout" in docs.read_text()
+    assert (tmp_path / "figures" / "perception" / "heatmaps_r2.png").stat().st_size > 5000
