@@ -68,7 +68,7 @@ class Sink:
 
     def on_position(self, position_m: np.ndarray, velocity_m_s: np.ndarray, now: float) -> None:
         self._time(now)
-        self.rec.uav_pose(position_m)
+        self.rec.uav_pose(position_m, velocity_m_s)
         if self._last_vel is not None:
             dt = now - self._last_vel[0]
             if 0.0 < dt < 1.0:

@@ -101,6 +101,7 @@ def _row(out: Path, path: Path, mission: Mission, feasible: bool | str, run: Run
         "feasible": feasible,
         **s,
     }
+    row["wall_s"] = run.wall_s  # how long the flight took to fly here (campaign planning, not a result)
     row["incursion"] = s.get("min_obstacle_clearance_m") is not None and s["min_obstacle_clearance_m"] < 0.0
     row["limit_violations"] = violations(mission, s)
     return row

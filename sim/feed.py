@@ -121,8 +121,10 @@ class WorldFeed:
         rec, wall = self.recorder, self.wall()
         start = self.mission_start_wall_s
         rec.time(wall - self.epoch_s, wall, wall - start if start is not None else None)
-        rec.points("world/truth/uav", v.position_m, (0, 90, 200), radius=1.5)
-        rec.values("world/truth/uav", velocity_m_s=np.asarray(v.velocity_m_s, dtype=float), t_s=np.array([t_s]))
+        velocity = np.asarray(v.velocity_m_s, dtype=float)
+        rec.points(
+            "world/truth/uav", v.position_m, (0, 90, 200), radius=1.5, velocity_m_s=velocity, t_s=np.array([t_s])
+        )
         for k, (node, p) in enumerate(zip(self.mission.nodes, self.world.node_positions_m(t_s), strict=True)):
             rec.points(f"world/truth/node/{node.id}", p, node_color(k), radius=5.0, labels=[node.id])
         for jam, p in zip(self.mission.jammers, self.world.jammer_positions_m(t_s), strict=True):

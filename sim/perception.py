@@ -96,6 +96,7 @@ def run(
             "source": mission.name,
             **cell,
             **flown.summary,
+            "wall_s": flown.wall_s,
             "incursion": (flown.summary.get("min_obstacle_clearance_m") or 0.0) < 0.0,
             "limit_violations": violations(mission, flown.summary),
         }

@@ -19,6 +19,7 @@ import sys
 import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any
 
@@ -98,7 +99,14 @@ def run_flights(
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=min(workers, len(flights)), mp_context=ctx) as pool:
         futures = {pool.submit(fly_one, f): k for k, f in enumerate(flights)}
-        return _gather(futures, flights, progress, as_completed(futures), on_result)
+        try:
+            return _gather(futures, flights, progress, as_completed(futures), on_result)
+        except BrokenProcessPool as exc:
+            running = [flights[k].label for fut, k in futures.items() if not fut.done() or fut.exception()]
+            raise PoolError(
+                "a worker process died (killed: out of memory?) while flying one of: "
+                + ", ".join(running[: min(workers, len(running)) + 1])
+            ) from exc
 
 
 def _gather(

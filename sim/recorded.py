@@ -10,6 +10,9 @@ on the ``wall`` timeline; the simulator's ``sim.rrd`` carries the ground truth
 reader (``rerun.chunk.RrdReader``), the rows turned into the truth rows and
 companion record that :func:`companion.flight.metrics.summarize` scores, so the
 summary is computed by the same code as summary.json, from what was recorded.
+A real flight has no simulator: its companion.rrd alone is scored from the
+companion's own telemetry (``world/uav/pose`` with ``velocity_m_s``) and the
+bits it counted (``series/remaining_bits``); ``report.positions_from`` says which.
 """
 
 from __future__ import annotations
@@ -172,20 +175,29 @@ def companion_record(rec: Recorded) -> dict[str, Any]:
     return record
 
 
-def truth_rows(rec: Recorded, mission: Mission) -> list[dict[str, Any]]:
-    """The simulator's recorded ground truth as summarize's truth rows (``wall_s``, ``t_s``, ``position_m``,
-    ``velocity_m_s``, ``bits`` per node, latest-at each sample)."""
-    positions = {w: p[0] for w, p in rec.values("/world/truth/uav", "Points3D:positions") if p and not np.isnan(w)}
-    velocities = dict(_any_values(rec, "/world/truth/uav", "velocity_m_s"))
-    clock = {w: v[0] for w, v in _any_values(rec, "/world/truth/uav", "t_s")}  # the simulator's own clock
+def truth_rows(rec: Recorded, mission: Mission) -> tuple[list[dict[str, Any]], str]:
+    """summarize's truth rows (``wall_s``, ``t_s``, ``position_m``, ``velocity_m_s``, ``bits`` per node, latest-at
+    each sample) and where they come from: the simulator's ground truth when a sim.rrd is there, else (a real
+    flight) the companion's own telemetry (``world/uav/pose``) and the bits it counted (``series/remaining_bits``)."""
+    truth = {w: p[0] for w, p in rec.values("/world/truth/uav", "Points3D:positions") if p and not np.isnan(w)}
+    if truth:
+        entity, positions, source = "/world/truth/uav", truth, "ground truth (the simulator's recording)"
+        bits_of = [_series(rec, f"/series/truth_bits_received/{n.id}") for n in mission.nodes]
+    else:
+        entity, source = "/world/uav/pose", "the companion's telemetry (no ground truth in the recordings)"
+        positions = {w: p[0] for w, p in rec.values(entity, "Points3D:positions") if p and not np.isnan(w)}
+        bits_of = []
+        for n in mission.nodes:
+            t, remaining = _series(rec, f"/series/remaining_bits/{n.id}")
+            bits_of.append((t, n.data_bits - remaining))
     if not positions:
         raise RecordingError(
-            f"{', '.join(map(str, rec.files))}: no ground truth (world/truth/uav; a sim.rrd is needed)"
+            f"{', '.join(map(str, rec.files))}: no vehicle positions (world/truth/uav or world/uav/pose)"
         )
+    velocities = dict(_any_values(rec, entity, "velocity_m_s"))
+    clock = {w: v[0] for w, v in _any_values(rec, entity, "t_s")}  # the simulator's own clock, when it is there
     wall = np.array(sorted(positions))
-    bits = np.stack(
-        [_latest_at(wall, _series(rec, f"/series/truth_bits_received/{n.id}")) for n in mission.nodes], axis=1
-    )
+    bits = np.stack([_latest_at(wall, b) for b in bits_of], axis=1) if bits_of else np.zeros((wall.size, 0))
     rows = []
     for k, w in enumerate(wall):
         rows.append(
@@ -197,7 +209,7 @@ def truth_rows(rec: Recorded, mission: Mission) -> list[dict[str, Any]]:
                 "bits": bits[k].tolist(),
             }
         )
-    return rows
+    return rows, source
 
 
 def _any_values(rec: Recorded, entity: str, name: str) -> list[tuple[float, list[float]]]:
@@ -210,14 +222,15 @@ def _any_values(rec: Recorded, entity: str, name: str) -> list[tuple[float, list
 def rebuild(rec: Recorded) -> tuple[Mission, dict[str, Any], dict[str, np.ndarray]]:
     """The mission, the summary (summary.json's fields) and the mission-time series for the figures."""
     mission = mission_of(rec)
-    truth = truth_rows(rec, mission)
+    truth, source = truth_rows(rec, mission)
     record = companion_record(rec)
     summary = summarize(mission, truth, record)
     summary.update(companion_fields(record))
     summary["report"] = {
         "recordings": [str(f) for f in rec.files],
         "recording_ids": sorted(rec.recording_ids),
-        "truth_samples": len(truth),
+        "positions_from": source,
+        "samples": len(truth),
         "counters_recorded": rec.text("/flight/counters") is not None,
     }
     start = record["mission_start_wall_s"] or truth[0]["wall_s"]

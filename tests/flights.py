@@ -175,6 +175,25 @@ def check_report(out: Path, summary: dict, scratch: Path) -> dict:
     assert rebuilt["replans"] == summary["replans"] and rebuilt["planner"] == summary["planner"]
     for fig in ("fig4_7_paths.png", "fig5_remaining_data.png", "fig6_rate.png", "fig9_speed.png"):
         assert (report / fig).stat().st_size > 10_000, fig
+    assert rebuilt["report"]["positions_from"].startswith("ground truth")
+    # a real vehicle's recording: the companion's alone, no ground truth (its own telemetry and counted bits)
+    (alone / "sim.rrd").unlink()
+    own = scratch / "report-companion"
+    run = subprocess.run(
+        [sys.executable, "-m", "companion.cli", "report", str(alone / "companion.rrd"), "--out", str(own)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
+    alone_summary = json.loads((own / "summary.json").read_text())
+    assert alone_summary["report"]["positions_from"].startswith("the companion's telemetry")
+    assert alone_summary["completed"] == summary["completed"]
+    assert abs(alone_summary["mission_time_s"] - summary["mission_time_s"]) <= 0.1
+    for node, bits in summary["bits_collected"].items():  # what the companion counted from the radio's reports
+        assert abs(alone_summary["bits_collected"][node] - bits) <= 0.02 * bits, node
+    assert abs(alone_summary["max_speed_m_s"] - summary["max_speed_m_s"]) <= 0.05 * summary["max_speed_m_s"]
     return rebuilt
 
 

@@ -68,9 +68,9 @@ def test_the_screen_labels_infeasible_missions_and_passes_the_reference() -> Non
 @pytest.mark.slow
 def test_a_small_campaign_and_its_aggregate(tmp_path: Path) -> None:
     out = tmp_path / "campaign"
-    results = campaign.run_random(6, 2, out, ["cfc-sca-fast"], workers=2, progress=False)
+    results = campaign.run_random(3, 2, out, ["cfc-sca-fast"], workers=2, progress=False)  # 1–2 nodes: CI time
     rows = results["runs"]
-    assert len(rows) == 6 and json.loads((out / "results.json").read_text()) == results
+    assert len(rows) == 3 and json.loads((out / "results.json").read_text()) == results
     for row in rows:  # every row re-flyable alone, with the screen's verdict
         assert (out / row["mission_file"]).is_file() and (row["feasible"] is True or isinstance(row["feasible"], str))
         assert Mission.from_file(out / row["mission_file"]).name == row["mission"]
@@ -93,11 +93,11 @@ def test_a_small_campaign_and_its_aggregate(tmp_path: Path) -> None:
     lost, kept = runs[0], runs[1:]
     stamps = {p: p.stat().st_mtime_ns for p in kept}
     lost.unlink()
-    again = campaign.run_random(6, 2, out, ["cfc-sca-fast"], workers=1, progress=False)
+    again = campaign.run_random(3, 2, out, ["cfc-sca-fast"], workers=1, progress=False)
     assert lost.exists() and all(p.stat().st_mtime_ns == stamps[p] for p in kept)
     assert [r["mission_file"] for r in again["runs"]] == [r["mission_file"] for r in rows]
     docs = tmp_path / "docs" / "mc.md"
-    campaign.write_docs(again, campaign.aggregate(again), docs, "corridor campaign random --missions 6 --seed 2")
+    campaign.write_docs(again, campaign.aggregate(again), docs, "corridor campaign random --missions 3 --seed 2")
     text = docs.read_text()
     assert f"{agg['completed_feasible']} of {agg['feasible']} feasible missions completed" in text
     assert (docs.parent / "figures" / "montecarlo" / "time_ratios.png").stat().st_size > 5000

@@ -204,16 +204,22 @@ class Recorder:
         color: tuple[int, int, int],
         radius: float = 3.0,
         labels: list[str] | None = None,
+        **values: np.ndarray,
     ) -> None:
-        self.rec.log(entity, self.rr.Points3D(np.atleast_2d(positions_m), radii=radius, colors=[color], labels=labels))
+        """Points (m ENU) and, in the same row, any named arrays beside them (``values``)."""
+        extra = [self.rr.AnyValues(**values)] if values else []
+        points = self.rr.Points3D(np.atleast_2d(positions_m), radii=radius, colors=[color], labels=labels)
+        self.rec.log(entity, points, *extra)
 
     def line(self, entity: str, points_m: np.ndarray, color: tuple[int, int, int], static: bool = False) -> None:
         if len(points_m) >= 2:
             self.rec.log(entity, self.rr.LineStrips3D([np.asarray(points_m)], colors=[color]), static=static)
 
     # ------------------------------------------------------------------- UAV
-    def uav_pose(self, position_m: np.ndarray) -> None:
-        self.rec.log("world/uav/pose", self.rr.Points3D([position_m], radii=2.0, colors=[UAV_COLOR]))
+    def uav_pose(self, position_m: np.ndarray, velocity_m_s: np.ndarray | None = None) -> None:
+        """The vehicle as the companion hears it (m, m/s ENU): a real flight's only record of where it flew."""
+        extra = [] if velocity_m_s is None else [self.rr.AnyValues(velocity_m_s=np.asarray(velocity_m_s, dtype=float))]
+        self.rec.log("world/uav/pose", self.rr.Points3D([position_m], radii=2.0, colors=[UAV_COLOR]), *extra)
         if not self._path_flown or np.linalg.norm(position_m - self._path_flown[-1]) > 2.0:
             # the path so far, re-logged at every 2 m: it ends at the vehicle (about 1.5 MB for a 1 km flight)
             self._path_flown.append(np.asarray(position_m, dtype=float).copy())
