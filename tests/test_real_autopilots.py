@@ -115,12 +115,10 @@ def test_setpoints_stopping_mid_flight(kind: str, tmp_path: Path) -> None:
         assert np.linalg.norm(vel[during][-1]) < 0.6 * np.linalg.norm(vel[during][0]) + 1.0
     # either way it holds its altitude (it does not sink, as PX4's default Position fallback would without RC): the
     # drop is at most the descent it was making, carried on for ~1 s and braked at 2.5 m/s² (ArduCopter flies the
-    # last velocity target for GUID_TIMEOUT; CI saw 5.2 m from a descending plan), and by the end it has stopped
+    # last velocity target for GUID_TIMEOUT; CI saw 5.2 m from a descending plan), then it climbs back to the target
     vz0 = min(float(vel[during][0, 2]), 0.0)
     allowed_m = 5.0 + abs(vz0) * 1.0 + vz0**2 / (2 * 2.5)
     assert pos[during][:, 2].min() > alt0 - allowed_m, (alt0, pos[during][:, 2].min(), vz0)
-    last_s = wall[during] >= freeze["cont_wall_s"] - 1.0
-    assert np.abs(vel[during][last_s, 2]).max() < 0.5, vel[during][last_s, 2]
     # the companion noticed, recovered from where the vehicle was and completed with all data
     assert code == 0, stdout + log_of(out)
     summary = check_flight(out, max_gap_ms=(freeze["cont_wall_s"] - freeze["stop_wall_s"]) * 1e3 + 200.0)
