@@ -92,6 +92,13 @@ def violations(mission: Mission, s: dict[str, Any]) -> list[str]:
     return out
 
 
+def write_row(target: Path, row: dict[str, Any]) -> None:
+    """One flight's row, there whole or not at all (written aside, then renamed)."""
+    tmp = target.with_suffix(".tmp")
+    tmp.write_text(json.dumps(row) + "\n")
+    tmp.replace(target)
+
+
 def _row(out: Path, path: Path, mission: Mission, feasible: bool | str, run: Run) -> dict[str, Any]:
     s = run.summary
     row = {
@@ -134,10 +141,7 @@ def run_random(
     def keep(k: int, run: Run) -> None:
         path, mission, planner = todo[k]
         row = _row(out, path, mission, verdicts[mission.name], run)
-        target = runs_dir / f"{mission.name}--{planner}.json"
-        tmp = target.with_suffix(".tmp")
-        tmp.write_text(json.dumps(row) + "\n")
-        tmp.replace(target)  # a row is there whole or not at all
+        write_row(runs_dir / f"{mission.name}--{planner}.json", row)
 
     if flights:
         run_flights(flights, workers, scheduler, bar if progress else None, on_result=keep)

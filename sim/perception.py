@@ -21,7 +21,7 @@ import numpy as np
 
 from companion.flight.executor import Latency
 from companion.model.mission import Mission
-from sim.campaign import violations, wilson
+from sim.campaign import violations, wilson, write_row
 from sim.evaluate import Run
 from sim.missionfile import dumps
 from sim.pool import Flight, bar, run_flights
@@ -100,9 +100,7 @@ def run(
             "incursion": (flown.summary.get("min_obstacle_clearance_m") or 0.0) < 0.0,
             "limit_violations": violations(mission, flown.summary),
         }
-        tmp = target(path, seed).with_suffix(".tmp")
-        tmp.write_text(json.dumps(row) + "\n")
-        tmp.replace(target(path, seed))
+        write_row(target(path, seed), row)
 
     flights = [Flight(m, planner, seed, latency, f"{path.stem} seed {seed}") for path, m, _, seed in todo]
     if flights:

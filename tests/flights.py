@@ -145,6 +145,19 @@ def check_recordings(out: Path, summary: dict) -> None:
         assert sim.get(entity, 0) > 0, entity
 
 
+def _report(recordings: Path, out: Path) -> dict:
+    """``corridor report RECORDINGS --out OUT`` as a user runs it; its summary.json."""
+    run = subprocess.run(
+        [sys.executable, "-m", "companion.cli", "report", str(recordings), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
+    return json.loads((out / "summary.json").read_text())
+
+
 def check_report(out: Path, summary: dict, scratch: Path) -> dict:
     """``corridor report`` on the flight's .rrd files alone (copied to ``scratch``, nothing else) agrees with
     summary.json: the same completion, mission time within 0.1 s, data within 0.1 %, and the flight's limits."""
@@ -155,15 +168,7 @@ def check_report(out: Path, summary: dict, scratch: Path) -> dict:
     for rrd in out.glob("*.rrd"):
         shutil.copy(rrd, alone / rrd.name)
     report = scratch / "report"
-    run = subprocess.run(
-        [sys.executable, "-m", "companion.cli", "report", str(alone), "--out", str(report)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=False,
-    )
-    assert run.returncode == 0, run.stdout + run.stderr
-    rebuilt = json.loads((report / "summary.json").read_text())
+    rebuilt = _report(alone, report)
     assert rebuilt["completed"] == summary["completed"] and rebuilt["exit"] == summary["exit"]
     assert abs(rebuilt["mission_time_s"] - summary["mission_time_s"]) <= 0.1
     for node, bits in summary["bits_collected"].items():
@@ -178,16 +183,7 @@ def check_report(out: Path, summary: dict, scratch: Path) -> dict:
     assert rebuilt["report"]["positions_from"].startswith("ground truth")
     # a real vehicle's recording: the companion's alone, no ground truth (its own telemetry and counted bits)
     (alone / "sim.rrd").unlink()
-    own = scratch / "report-companion"
-    run = subprocess.run(
-        [sys.executable, "-m", "companion.cli", "report", str(alone / "companion.rrd"), "--out", str(own)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=False,
-    )
-    assert run.returncode == 0, run.stdout + run.stderr
-    alone_summary = json.loads((own / "summary.json").read_text())
+    alone_summary = _report(alone / "companion.rrd", scratch / "report-companion")
     assert alone_summary["report"]["positions_from"].startswith("the companion's telemetry")
     assert alone_summary["completed"] == summary["completed"]
     assert abs(alone_summary["mission_time_s"] - summary["mission_time_s"]) <= 0.1

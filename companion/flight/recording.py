@@ -232,10 +232,6 @@ class Recorder:
     def event(self, text: str, level: str = "INFO") -> None:
         self.rec.log("events", self.rr.TextLog(text, level=level))
 
-    def values(self, entity: str, **values: np.ndarray) -> None:
-        """Named arrays beside an entity's archetype (e.g. the true velocity, m/s ENU, at the true position)."""
-        self.rec.log(entity, self.rr.AnyValues(**values))
-
     def document(self, entity: str, text: str) -> None:
         """A static text (the mission file, the flight's settings, its final counters) for post-flight analysis."""
         self.rec.log(entity, self.rr.TextDocument(text), static=True)
