@@ -364,6 +364,16 @@ def _floats(text: str) -> tuple[float, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
 
 
+def _predictions(text: str) -> tuple:
+    from companion.model.mission import Prediction
+
+    try:
+        return tuple(Prediction(x.strip()) for x in text.split(",") if x.strip())
+    except ValueError:
+        kinds = ", ".join(p.value for p in Prediction)
+        raise argparse.ArgumentTypeError(f"expected comma-separated trackers ({kinds}), got {text!r}") from None
+
+
 def cmd_perception(args: argparse.Namespace) -> int:
     from companion.flight.executor import Latency
     from companion.planning.planners import PLANNERS, PlannerError
@@ -385,6 +395,7 @@ def cmd_perception(args: argparse.Namespace) -> int:
         args.sigmas,
         args.dropouts,
         args.rates,
+        args.predictions,
         workers,
         args.scheduler,
         Latency(args.latency),
@@ -395,7 +406,8 @@ def cmd_perception(args: argparse.Namespace) -> int:
     for c in aggregated["cells"]:
         pen = c["time_penalty_mean"]
         print(
-            f"rate {c['rate_hz']:g} Hz  σ {c['sigma_m']:>4g} m  dropout {c['dropout']:<4g}  "
+            (f"{c['prediction']}  " if c["prediction"] else "")
+            + f"rate {c['rate_hz']:g} Hz  σ {c['sigma_m']:>4g} m  dropout {c['dropout']:<4g}  "
             f"completed {c['completed']}/{c['flights']}  penalty " + (f"{pen:+.1%}" if pen is not None else "–")
         )
     print(f"wrote {out / 'results.json'}" + (f" and {args.docs}" if args.docs else ""))
@@ -620,6 +632,12 @@ def build_parser() -> argparse.ArgumentParser:
     cq.add_argument("--sigmas", type=_floats, default=(2.0, 5.0, 10.0, 20.0, 50.0), help="report noise σ, m")
     cq.add_argument("--dropouts", type=_floats, default=(0.0, 0.25, 0.5, 0.75), help="report dropout fractions")
     cq.add_argument("--rates", type=_floats, default=(), help="report rates, Hz (default: each mission's own)")
+    cq.add_argument(
+        "--predictions",
+        type=_predictions,
+        default=(),
+        help="trackers to fly each cell with, e.g. imm,constant_velocity (default: each mission's own)",
+    )
     cq.add_argument("--planner", default="cfc-sca-fast")
     cq.add_argument("--workers", type=_positive_int, default=None, help="local worker processes (default: all cores)")
     cq.add_argument("--scheduler", default=None, help="a Dask scheduler address, or 'local'")

@@ -2,12 +2,14 @@
 
 Each mission is flown again with its ``[sensing]`` changed: report position noise
 σ (m), report dropout (the fraction of reports lost) and report rate (Hz), several
-seeds each, through the evaluator's flight loop. Every variant is written as a
-mission file (``DIR/missions/<mission>--s<σ>-d<dropout>-r<rate>.toml``) so that a
+seeds each, through the evaluator's flight loop, optionally with each of several
+trackers (``[planner] prediction``: constant velocity or the IMM bank). Every
+variant is written as a mission file
+(``DIR/missions/<mission>--s<σ>-d<dropout>-r<rate>[-p<prediction>].toml``) so that a
 failure can be re-flown alone; each flight's row is kept as it ends
 (``DIR/runs/``), so an interrupted sweep resumes. A cell's time penalty is the
 mean, over its completed flights, of the mission time against the same mission,
-rate and seed at the sweep's cleanest cell (smallest σ, no dropout).
+rate, prediction and seed at the sweep's cleanest cell (smallest σ, no dropout).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from companion.flight.executor import Latency
-from companion.model.mission import Mission
+from companion.model.mission import Mission, Prediction
 from sim.campaign import violations, wilson, write_row
 from sim.evaluate import Run
 from sim.missionfile import dumps
@@ -30,14 +32,21 @@ SIGMAS_M = (2.0, 5.0, 10.0, 20.0, 50.0)
 DROPOUTS = (0.0, 0.25, 0.5, 0.75)
 
 
-def _tag(sigma_m: float, dropout: float, rate_hz: float) -> str:
-    return f"s{sigma_m:g}-d{dropout:g}-r{rate_hz:g}"
+def _tag(sigma_m: float, dropout: float, rate_hz: float, prediction: Prediction | None) -> str:
+    tag = f"s{sigma_m:g}-d{dropout:g}-r{rate_hz:g}"
+    return tag if prediction is None else f"{tag}-p{prediction.value}"
 
 
 def variants(
-    sources: list[Path], out: Path, sigmas: tuple[float, ...], dropouts: tuple[float, ...], rates: tuple[float, ...]
-) -> list[tuple[Path, Mission, dict[str, float]]]:
-    """Every mission × σ × dropout × rate, written to ``out/missions``; ``rates`` empty: each mission's own."""
+    sources: list[Path],
+    out: Path,
+    sigmas: tuple[float, ...],
+    dropouts: tuple[float, ...],
+    rates: tuple[float, ...],
+    predictions: tuple[Prediction, ...] = (),
+) -> list[tuple[Path, Mission, dict[str, Any]]]:
+    """Every mission × σ × dropout × rate × prediction, written to ``out/missions``; ``rates`` or
+    ``predictions`` empty: each mission's own."""
     folder = out / "missions"
     folder.mkdir(parents=True, exist_ok=True)
     found = []
@@ -47,19 +56,28 @@ def variants(
         for rate in rates or (own_rate,):
             for sigma in sigmas:
                 for dropout in dropouts:
-                    variant = json.loads(json.dumps(data))
-                    variant["sensing"] = {
-                        **variant.get("sensing", {}),
-                        "position_noise_m": float(sigma),
-                        "dropout": float(dropout),
-                        "report_rate_hz": float(rate),
-                    }
-                    path = folder / f"{data['name']}--{_tag(sigma, dropout, rate)}.toml"
-                    text = dumps(variant)
-                    if not path.exists() or path.read_text(encoding="utf-8") != text:
-                        path.write_text(text, encoding="utf-8")
-                    cell = {"sigma_m": float(sigma), "dropout": float(dropout), "rate_hz": float(rate)}
-                    found.append((path, Mission.from_file(path), cell))
+                    for prediction in predictions or (None,):
+                        variant = json.loads(json.dumps(data))
+                        variant["sensing"] = {
+                            **variant.get("sensing", {}),
+                            "position_noise_m": float(sigma),
+                            "dropout": float(dropout),
+                            "report_rate_hz": float(rate),
+                        }
+                        if prediction is not None:
+                            variant["planner"] = {**variant.get("planner", {}), "prediction": prediction.value}
+                        path = folder / f"{data['name']}--{_tag(sigma, dropout, rate, prediction)}.toml"
+                        text = dumps(variant)
+                        if not path.exists() or path.read_text(encoding="utf-8") != text:
+                            path.write_text(text, encoding="utf-8")
+                        mission = Mission.from_file(path)
+                        cell = {
+                            "sigma_m": float(sigma),
+                            "dropout": float(dropout),
+                            "rate_hz": float(rate),
+                            "prediction": mission.planner.prediction.value,
+                        }
+                        found.append((path, mission, cell))
     return found
 
 
@@ -71,13 +89,14 @@ def run(
     sigmas: tuple[float, ...] = SIGMAS_M,
     dropouts: tuple[float, ...] = DROPOUTS,
     rates: tuple[float, ...] = (),
+    predictions: tuple[Prediction, ...] = (),
     workers: int = 1,
     scheduler: str | None = None,
     latency: Latency = Latency.MEASURED,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Fly the sweep (resuming ``out/runs``); returns results.json's dict (also written, with aggregate.json)."""
-    cells = variants(sources, out, sigmas, dropouts, rates)
+    cells = variants(sources, out, sigmas, dropouts, rates, predictions)
     runs_dir = out / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
     jobs = [(path, m, cell, m.seed + s) for path, m, cell in cells for s in range(seeds)]
@@ -117,6 +136,7 @@ def run(
             "sigmas_m": list(sigmas),
             "dropouts": list(dropouts),
             "rates_hz": list(rates),
+            "predictions": [p.value for p in predictions],
         },
         "runs": rows,
     }
@@ -126,29 +146,34 @@ def run(
 
 
 def aggregate(results: dict[str, Any]) -> dict[str, Any]:
-    """Per (rate, σ, dropout) cell: flights, completed, success (Wilson 95 %), mean time penalty against the
-    cleanest cell of the same source mission, rate and seed, incursions and violations; from the rows alone."""
+    """Per (prediction, rate, σ, dropout) cell: flights, completed, success (Wilson 95 %), mean mission time,
+    mean time penalty against the cleanest cell of the same source mission, rate, prediction and seed,
+    incursions and violations; from the rows alone."""
     rows = results["runs"]
     sigma0 = min(r["sigma_m"] for r in rows)
+
+    def pred(r: dict[str, Any]) -> str:
+        return r.get("prediction", "")
+
+    def same(r: dict[str, Any]) -> tuple:
+        return (r["source"], r["rate_hz"], pred(r), r["seed"])
+
     base = {
-        (r["source"], r["rate_hz"], r["seed"]): r["mission_time_s"]
+        same(r): r["mission_time_s"]
         for r in rows
         if r["sigma_m"] == sigma0 and r["dropout"] == 0.0 and r.get("completed")
     }
-    cells: dict[tuple[float, float, float], list[dict[str, Any]]] = {}
+    cells: dict[tuple[str, float, float, float], list[dict[str, Any]]] = {}
     for r in rows:
-        cells.setdefault((r["rate_hz"], r["sigma_m"], r["dropout"]), []).append(r)
+        cells.setdefault((pred(r), r["rate_hz"], r["sigma_m"], r["dropout"]), []).append(r)
     out = []
-    for (rate, sigma, dropout), rs in sorted(cells.items()):
+    for (prediction, rate, sigma, dropout), rs in sorted(cells.items()):
         done = [r for r in rs if r.get("completed")]
-        penalties = [
-            r["mission_time_s"] / base[(r["source"], r["rate_hz"], r["seed"])] - 1.0
-            for r in done
-            if (r["source"], r["rate_hz"], r["seed"]) in base
-        ]
+        penalties = [r["mission_time_s"] / base[same(r)] - 1.0 for r in done if same(r) in base]
         lo, hi = wilson(len(done), len(rs))
         out.append(
             {
+                "prediction": prediction,
                 "rate_hz": rate,
                 "sigma_m": sigma,
                 "dropout": dropout,
@@ -156,6 +181,7 @@ def aggregate(results: dict[str, Any]) -> dict[str, Any]:
                 "completed": len(done),
                 "success_rate": len(done) / len(rs),
                 "success_ci95": [lo, hi],
+                "mission_time_mean_s": float(np.mean([r["mission_time_s"] for r in done])) if done else None,
                 "time_penalty_mean": float(np.mean(penalties)) if penalties else None,
                 "time_penalty_max": float(np.max(penalties)) if penalties else None,
                 "incursions": sum(1 for r in rs if r.get("incursion")),
@@ -192,8 +218,9 @@ def write_docs(results: dict[str, Any], aggregated: dict[str, Any], md_path: Pat
         f"σ = {aggregated['baseline_sigma_m']:g} m with no dropout.",
         "",
     ]
-    for rate in sorted({c["rate_hz"] for c in cells}):
-        sub = [c for c in cells if c["rate_hz"] == rate]
+    for prediction, rate in sorted({(c["prediction"], c["rate_hz"]) for c in cells}):
+        sub = [c for c in cells if c["rate_hz"] == rate and c["prediction"] == prediction]
+        who = f", {prediction}" if prediction else ""
         sigmas = sorted({c["sigma_m"] for c in sub})
         drops = sorted({c["dropout"] for c in sub})
         grid = {(c["sigma_m"], c["dropout"]): c for c in sub}
@@ -210,26 +237,27 @@ def write_docs(results: dict[str, Any], aggregated: dict[str, Any], md_path: Pat
             ax.set_yticks(range(len(sigmas)), [f"{s:g}" for s in sigmas])
             ax.set_xlabel("report dropout")
             ax.set_ylabel("report noise σ (m)")
-            ax.set_title(f"{title}, reports at {rate:g} Hz")
+            ax.set_title(f"{title}, reports at {rate:g} Hz{who}", fontsize=9)
             for i in range(len(sigmas)):
                 for j in range(len(drops)):
                     if np.isfinite(values[i, j]):
                         ax.text(j, i, fmt.format(values[i, j]), ha="center", va="center", color="w", fontsize=8)
             fig.colorbar(im, ax=ax)
         fig.tight_layout()
-        fig_path = fig_dir / f"heatmaps_r{rate:g}.png"
+        fig_path = fig_dir / (f"heatmaps_r{rate:g}" + (f"_{prediction}" if prediction else "") + ".png")
         fig.savefig(fig_path, dpi=110)
         plt.close(fig)
-        lines += [f"![success and penalty at {rate:g} Hz]({fig_path.relative_to(md_path.parent)})", ""]
+        lines += [f"![success and penalty at {rate:g} Hz{who}]({fig_path.relative_to(md_path.parent)})", ""]
     lines += [
-        "| rate (Hz) | σ (m) | dropout | flights | completed | success | 95 % CI | mean penalty | max penalty "
-        "| incursions | violations |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| prediction | rate (Hz) | σ (m) | dropout | flights | completed | success | 95 % CI | mean penalty "
+        "| max penalty | incursions | violations |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for c in cells:
         pen = c["time_penalty_mean"]
         lines.append(
-            f"| {c['rate_hz']:g} | {c['sigma_m']:g} | {c['dropout']:g} | {c['flights']} | {c['completed']} | "
+            f"| {c['prediction'] or '–'} | {c['rate_hz']:g} | {c['sigma_m']:g} | {c['dropout']:g} | {c['flights']} "
+            f"| {c['completed']} | "
             f"{c['success_rate']:.0%} | {c['success_ci95'][0]:.0%}–{c['success_ci95'][1]:.0%} | "
             + (f"{pen:+.1%} | {c['time_penalty_max']:+.1%}" if pen is not None else "– | –")
             + f" | {c['incursions']} | {c['limit_violations']} |"
@@ -242,13 +270,69 @@ def write_docs(results: dict[str, Any], aggregated: dict[str, Any], md_path: Pat
         pen = c["time_penalty_mean"]
         ok_s, ok_p = c["success_rate"] >= 0.99, pen is not None and pen <= 0.10
         lines.append(
-            f"- reports at {c['rate_hz']:g} Hz: {c['completed']} of {c['flights']} flights completed "
+            f"- reports at {c['rate_hz']:g} Hz{', ' + c['prediction'] if c['prediction'] else ''}: "
+            f"{c['completed']} of {c['flights']} flights completed "
             f"({c['success_rate']:.0%}; goal ≥ 99 %: {'met' if ok_s else '**not met**'}); mean time penalty "
             + (f"{pen:+.1%}" if pen is not None else "not measurable")
             + f" (goal ≤ +10 %: {'met' if ok_p else '**not met**'})."
         )
+    lines += _prediction_comparison(results["runs"])
     lines += ["", "## Failures", ""]
     failures = [(c, f) for c in cells for f in c["failures"]]
     lines += [f"- `{f['mission_file']}` seed {f['seed']}: {f['exit']}" for _, f in failures] or ["None."]
     md_path.parent.mkdir(parents=True, exist_ok=True)
     md_path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+def _prediction_comparison(rows: list[dict[str, Any]]) -> list[str]:
+    """Paired comparison of the trackers: the same source mission, rate, σ, dropout and seed flown with each."""
+    kinds = sorted({r.get("prediction", "") for r in rows} - {""})
+    if len(kinds) < 2:
+        return []
+    lines = [
+        "",
+        "## Prediction: " + " against ".join(f"`{k}`" for k in kinds),
+        "",
+        "Each pair is the same variant mission and seed flown with each tracker (`[planner] prediction`).",
+        "",
+        "| source | rate (Hz) | σ (m) | dropout | " + " | ".join(f"{k}: completed, mean time" for k in kinds) + " |",
+        "|---|---|---|---|" + "---|" * len(kinds),
+    ]
+    groups: dict[tuple, dict[str, list[dict[str, Any]]]] = {}
+    for r in rows:
+        key = (r["source"], r["rate_hz"], r["sigma_m"], r["dropout"])
+        groups.setdefault(key, {}).setdefault(r.get("prediction", ""), []).append(r)
+    paired: dict[str, list[float]] = {k: [] for k in kinds}
+    wins = {k: 0 for k in kinds}
+    for key, by in sorted(groups.items()):
+        if not all(k in by for k in kinds):
+            continue
+        cols = []
+        for k in kinds:
+            done = [r for r in by[k] if r.get("completed")]
+            mean = f"{np.mean([r['mission_time_s'] for r in done]):.1f} s" if done else "–"
+            cols.append(f"{len(done)}/{len(by[k])}, {mean}")
+        lines.append(f"| {key[0]} | {key[1]:g} | {key[2]:g} | {key[3]:g} | " + " | ".join(cols) + " |")
+        seeds = {r["seed"] for k in kinds for r in by[k]}
+        for seed in seeds:
+            flown = {k: next((r for r in by[k] if r["seed"] == seed), None) for k in kinds}
+            if all(f is not None and f.get("completed") for f in flown.values()):
+                for k in kinds:
+                    paired[k].append(flown[k]["mission_time_s"])
+                best = min(kinds, key=lambda k: flown[k]["mission_time_s"])
+                wins[best] += 1
+    n = len(paired[kinds[0]])
+    lines.append("")
+    if n:
+        a, b = kinds[0], kinds[1]
+        diff = float(np.mean(np.array(paired[b]) / np.array(paired[a]) - 1.0))
+        lines.append(
+            f"Over the {n} pairs that both completed, `{b}` flew {abs(diff):.1%} "
+            f"{'longer' if diff > 0 else 'shorter'} on average than `{a}`; "
+            + ", ".join(f"`{k}` was the faster in {wins[k]}" for k in kinds)
+            + "."
+        )
+    done = {k: sum(1 for r in rows if r.get("prediction") == k and r.get("completed")) for k in kinds}
+    total = {k: sum(1 for r in rows if r.get("prediction") == k) for k in kinds}
+    lines.append("Completed: " + ", ".join(f"`{k}` {done[k]} of {total[k]}" for k in kinds) + ".")
+    return lines

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from conftest import MISSIONS
 
-from companion.model.mission import Mission, MotionKind
+from companion.model.mission import Mission, MotionKind, Prediction
 from sim import campaign, montecarlo
 from sim.missionfile import dumps
 from sim.screen import screen
@@ -109,13 +109,21 @@ def test_a_small_perception_sweep_and_its_cells(tmp_path: Path) -> None:
 
     out = tmp_path / "sweep"
     results = perception.run(
-        [MISSIONS / "reference.toml"], out, 1, sigmas=(2.0, 20.0), dropouts=(0.0, 0.5), workers=2, progress=False
+        [MISSIONS / "reference.toml"],
+        out,
+        1,
+        sigmas=(2.0, 20.0),
+        dropouts=(0.0, 0.5),
+        predictions=(Prediction.IMM,),
+        workers=2,
+        progress=False,
     )
     rows = results["runs"]
     assert len(rows) == 4
-    for row in rows:  # each variant is a mission file with the sensing it was flown with
-        sensing = Mission.from_file(out / row["mission_file"]).sensing
-        assert (sensing.position_noise_m, sensing.dropout) == (row["sigma_m"], row["dropout"])
+    for row in rows:  # each variant is a mission file with the sensing and tracker it was flown with
+        variant = Mission.from_file(out / row["mission_file"])
+        assert (variant.sensing.position_noise_m, variant.sensing.dropout) == (row["sigma_m"], row["dropout"])
+        assert variant.planner.prediction is Prediction.IMM and row["prediction"] == "imm"
     cells = {(c["sigma_m"], c["dropout"]): c for c in json.loads((out / "aggregate.json").read_text())["cells"]}
     assert set(cells) == {(2.0, 0.0), (2.0, 0.5), (20.0, 0.0), (20.0, 0.5)}
     base = next(r for r in rows if r["sigma_m"] == 2.0 and r["dropout"] == 0.0)
@@ -128,4 +136,35 @@ def test_a_small_perception_sweep_and_its_cells(tmp_path: Path) -> None:
     docs = tmp_path / "perception.md"
     perception.write_docs(results, perception.aggregate(results), docs, "corridor campaign perception …")
     assert "## The goal: σ = 20 m, 50 % dropout" in docs.read_text()
-    assert (tmp_path / "figures" / "perception" / "heatmaps_r2.png").stat().st_size > 5000
+    assert (tmp_path / "figures" / "perception" / "heatmaps_r2_imm.png").stat().st_size > 5000
+
+
+def test_the_tracker_comparison_is_computed_from_paired_rows() -> None:
+    from sim.perception import _prediction_comparison
+
+    def row(pred: str, seed: int, t: float | None, sigma: float = 20.0) -> dict:
+        return {
+            "source": "m",
+            "rate_hz": 2.0,
+            "sigma_m": sigma,
+            "dropout": 0.5,
+            "prediction": pred,
+            "seed": seed,
+            "completed": t is not None,
+            "mission_time_s": t,
+        }
+
+    rows = [
+        row("imm", 1, 50.0),
+        row("constant_velocity", 1, 55.0),
+        row("imm", 2, 60.0),
+        row("constant_velocity", 2, 54.0),
+    ]
+    rows += [row("imm", 3, 40.0), row("constant_velocity", 3, None), row("imm", 9, 40.0, sigma=5.0)]  # unpaired
+    text = "\n".join(_prediction_comparison(rows))
+    # pairs (55, 50) and (54, 60): imm / cv − 1 = (50/55 + 60/54) / 2 − 1 = +1.01 %
+    assert "Over the 2 pairs that both completed, `imm` flew 1.0% longer on average than `constant_velocity`" in text
+    assert "`constant_velocity` was the faster in 1, `imm` was the faster in 1" in text
+    assert "Completed: `constant_velocity` 2 of 3, `imm` 4 of 4." in text
+    assert "| m | 2 | 20 | 0.5 | 2/3, 54.5 s | 3/3, 50.0 s |" in text
+    assert "| m | 2 | 5 |" not in text  # a cell flown with one tracker only is no comparison

@@ -6,7 +6,18 @@ import numpy as np
 import pytest
 
 from companion.model import motion
-from companion.planning.prediction import Track, TrackerConfig, TrackPrediction, propagate, update
+from companion.planning.prediction import (
+    HYPOTHESES,
+    Hypothesis,
+    Track,
+    TrackerConfig,
+    TrackerKind,
+    TrackPrediction,
+    propagate,
+    update,
+)
+
+IMM = TrackerConfig(kind=TrackerKind.IMM)
 
 
 def implementations() -> dict[str, motion.MotionModel]:
@@ -18,7 +29,67 @@ def implementations() -> dict[str, motion.MotionModel]:
         "waypoints_once": motion.Waypoints((0.0, 0.0, 0.0), ((30.0, 0.0, 0.0),), 3.0, False),
         "random_walk": motion.RandomWalk((5.0, 5.0, 0.0), 2.0, 0.3, np.random.default_rng(1)),
         "track_prediction": TrackPrediction(track),
+        "imm_prediction": TrackPrediction(
+            _tracked(motion.ConstantVelocity((0.0, 0.0, 0.0), (1.0, 0.5, 0.0)), IMM), IMM
+        ),
     }
+
+
+def _tracked(truth: motion.MotionModel, config: TrackerConfig, seconds: float = 30.0, seed: int = 0) -> Track:
+    """A track fed 2 Hz reports of ``truth`` with 2 m noise."""
+    rng = np.random.default_rng(seed)
+    track = None
+    for k in range(int(2 * seconds)):
+        t = 0.5 * k
+        z = truth.position_m(np.array([t]))[0] + np.r_[rng.normal(0, 2.0, 2), 0.0]
+        track = Track.start(z, t) if track is None else update(track, z, 2.0, t, config)
+    assert track is not None
+    return track
+
+
+def _prediction_rms_m(
+    truth: motion.MotionModel, config: TrackerConfig, ahead_s: float, seconds: float = 120.0
+) -> float:
+    """RMS horizontal error of the prediction ``ahead_s`` ahead, over a run of 2 Hz reports (after 20 s)."""
+    rng = np.random.default_rng(1)
+    track, errs = None, []
+    for k in range(int(2 * seconds)):
+        t = 0.5 * k
+        z = truth.position_m(np.array([t]))[0] + np.r_[rng.normal(0, 2.0, 2), 0.0]
+        track = Track.start(z, t) if track is None else update(track, z, 2.0, t, config)
+        if t > 20.0:
+            e = (
+                TrackPrediction(track, config).position_m(np.array([t + ahead_s]))[0]
+                - truth.position_m(np.array([t + ahead_s]))[0]
+            )
+            errs.append(float(np.hypot(e[0], e[1])))
+    return float(np.sqrt(np.mean(np.square(errs))))
+
+
+def test_imm_picks_the_hypothesis_that_fits() -> None:
+    still = _tracked(motion.Static((5.0, 5.0, 0.0)), IMM)
+    moving = _tracked(motion.ConstantVelocity((0.0, 0.0, 0.0), (2.0, -1.0, 0.0)), IMM)
+    assert still.modes is not None and moving.modes is not None
+    p_still = dict(zip(HYPOTHESES, still.modes.probabilities, strict=True))
+    p_moving = dict(zip(HYPOTHESES, moving.modes.probabilities, strict=True))
+    assert p_still[Hypothesis.STATIONARY] > 0.5
+    assert p_moving[Hypothesis.STATIONARY] < 0.05
+    np.testing.assert_allclose(moving.velocity_m_s[:2], [2.0, -1.0], atol=0.35)
+    assert abs(sum(still.modes.probabilities) - 1.0) < 1e-12
+    # the mixture's covariance is at least each hypothesis's weighted spread: positive definite
+    assert np.all(np.linalg.eigvalsh(TrackPrediction(moving, IMM).covariance_m2(np.array([40.0, 60.0]))) > 0)
+
+
+def test_imm_predicts_turning_and_stopped_nodes_better_than_constant_velocity() -> None:
+    cv = TrackerConfig()
+    loop = motion.Waypoints((450.0, 300.0, 0.0), ((400.0, 350.0, 0.0), (350.0, 250.0, 0.0)), 3.0, True)
+    walk = motion.RandomWalk((0.0, 0.0, 0.0), 2.0, 0.3, np.random.default_rng(3))
+    still = motion.Static((5.0, 5.0, 0.0))
+    for truth in (loop, still):
+        assert _prediction_rms_m(truth, IMM, 1.0) < 0.8 * _prediction_rms_m(truth, cv, 1.0)
+    assert _prediction_rms_m(walk, IMM, 5.0) < _prediction_rms_m(walk, cv, 5.0)
+    straight = motion.ConstantVelocity((0.0, 0.0, 0.0), (2.0, -1.0, 0.0))
+    assert _prediction_rms_m(straight, IMM, 10.0) < 1.5 * _prediction_rms_m(straight, cv, 10.0)  # what it costs
 
 
 @pytest.mark.parametrize("name", list(implementations()))

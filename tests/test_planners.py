@@ -127,3 +127,26 @@ def test_unknown_planner_is_a_clear_error(reference: Mission) -> None:
 
     with pytest.raises(PlannerError, match="unknown planner"):
         make_planner("teleport", reference)
+
+
+def test_a_process_keeps_the_builds_of_its_last_missions_only(reference: Mission) -> None:
+    import gc
+    import weakref
+
+    from companion.planning import sca
+
+    cfg = sca.ScaConfig(interval_slots=10)
+    missions = [
+        replace(reference, planner=replace(reference.planner, safe_distance_m=10.0 + k)) for k in range(3)
+    ]  # three shapes: safe_distance_m is part of what a build depends on
+    first = sca.subproblem(missions[0], 6, cfg)
+    assert sca.subproblem(missions[0], 6, cfg) is first  # built once
+    gone = weakref.ref(first)
+    second = sca.subproblem(missions[1], 6, cfg)
+    del first
+    gc.collect()
+    assert gone() is not None  # two missions are kept
+    sca.subproblem(missions[2], 6, cfg)
+    gc.collect()
+    assert gone() is None  # the oldest was freed
+    assert sca.subproblem(missions[1], 6, cfg) is second

@@ -123,7 +123,7 @@ class Ingest:
 
     def __init__(self, mission: Mission, tracker: TrackerConfig | None = None, log_interval_s: float = 5.0) -> None:
         self.mission = mission
-        self.tracker = tracker or TrackerConfig()
+        self.tracker = tracker or TrackerConfig.for_mission(mission)
         self.node_ids = [n.id for n in mission.nodes]
         self.jammer_ids = [j.id for j in mission.jammers]
         self.tracks: dict[str, Track] = {}

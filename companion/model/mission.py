@@ -55,6 +55,13 @@ class LimitPolicy(enum.Enum):
     REFUSE = "refuse"  # refuse to start, naming the parameter
 
 
+class Prediction(enum.Enum):
+    """How the companion's tracker predicts nodes and jammers (:mod:`companion.planning.prediction`)."""
+
+    CONSTANT_VELOCITY = "constant_velocity"  # one constant-velocity Kalman filter (the paper's linear model)
+    IMM = "imm"  # a bank of constant-velocity, manoeuvring and stationary hypotheses
+
+
 class LinkLoss(enum.Enum):
     """What the autopilot does when the companion's setpoints stop (a lost link, a dead companion)."""
 
@@ -118,6 +125,12 @@ class PlannerConfig:
     slot_s: float = 0.1
     replan_period_s: float = 1.0
     safe_distance_m: float = 10.0
+    uncertainty_sigmas: float = 2.0  # k: the plan's rate threshold holds with nodes/jammers k σ off (0: off)
+    prediction: Prediction = Prediction.IMM
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.uncertainty_sigmas) and 0.0 <= self.uncertainty_sigmas <= 5.0):
+            raise ValueError(f"uncertainty_sigmas must be in [0, 5], got {self.uncertainty_sigmas}")
 
 
 @dataclass(frozen=True)
@@ -405,11 +418,18 @@ def _parse_mission(r: _Reader) -> Mission:
     p = r.table("planner", optional=True)
     planner = PlannerConfig()
     if p is not None:
-        p.reject_unknown({"slot_s", "replan_period_s", "safe_distance_m"})
+        p.reject_unknown({"slot_s", "replan_period_s", "safe_distance_m", "uncertainty_sigmas", "prediction"})
+        kind = p.string("prediction", Prediction.IMM.value)
+        try:
+            prediction = Prediction(kind)
+        except ValueError:
+            p.fail(f"expected one of {', '.join(k.value for k in Prediction)}, not {kind!r}", "prediction")
         planner = PlannerConfig(
             slot_s=p.number("slot_s", 0.1, lo=0.0, strict_lo=True, hi=10.0),
             replan_period_s=p.number("replan_period_s", 1.0, lo=0.0, strict_lo=True),
             safe_distance_m=p.number("safe_distance_m", 10.0, lo=0.0),
+            uncertainty_sigmas=p.number("uncertainty_sigmas", 2.0, lo=0.0, hi=5.0),
+            prediction=prediction,
         )
     s = r.table("sensing", optional=True)
     sensing = Sensing()

@@ -24,6 +24,7 @@ import numpy as np
 
 from companion.model.kinematics import Trajectory, rollout
 from companion.model.mission import Mission
+from companion.planning import uncertainty
 from companion.planning.corridor import InitialPath, direct_initial_path, initial_path
 from companion.planning.feasibility import infeasible_reasons
 from companion.planning.kinematic import kinematic_limit
@@ -145,6 +146,10 @@ class CfcScaPlanner:
 
     def _subproblem(self, req: PlanRequest, prob: ConvexSubproblem, active: int, ref: np.ndarray) -> Subproblem:
         t = req.t0_s + prob.point_times_s()
+        k = self.mission.planner.uncertainty_sigmas
+        node_shift, jammer_shift = uncertainty.shifts_m(req.nodes, t, k), uncertainty.shifts_m(req.jammers, t, k)
+        if not (np.any(node_shift > 0) or np.any(jammer_shift > 0)):  # exact positions (the oracle)
+            node_shift = jammer_shift = None
         return Subproblem(
             start=req.start,
             end_m=np.asarray(self.mission.uav.end_m, dtype=float),
@@ -155,6 +160,8 @@ class CfcScaPlanner:
             node_power_w=req.node_power_w,
             jammer_power_w=req.jammer_power_w,
             remaining_bits=np.maximum(req.remaining_bits, 0.0),
+            node_shift_m=node_shift,
+            jammer_shift_m=jammer_shift,
         )
 
     def _reference(self, prob: ConvexSubproblem, active: int, path_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

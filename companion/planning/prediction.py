@@ -3,16 +3,32 @@
 The paper predicts with an unconstrained linear MPC over a linear motion model;
 with a quadratic cost and no constraints its prediction is the model's
 propagation of the current state estimate. We make the estimate explicit with a
-constant-velocity Kalman filter fed by noisy position reports, and predict
-positions *with their covariance* over the planning horizon. Pure functions on
-frozen values: no clock, the caller passes times.
+Kalman filter fed by noisy position reports, and predict positions *with their
+covariance* over the planning horizon. Two trackers (:class:`TrackerKind`):
+
+* ``CONSTANT_VELOCITY``: one constant-velocity filter with white-acceleration
+  process noise (the paper's linear model).
+* ``IMM``: an interacting multiple model bank of three hypotheses
+  (:class:`Hypothesis`): constant velocity (low process noise), manoeuvring
+  (constant velocity with high process noise: turns at waypoints, a random
+  walk's heading) and stationary (velocity zero, position random walk). Between
+  reports the modes switch at ``switch_rate_hz``; each report mixes, updates
+  every hypothesis and reweighs them by their likelihood. A prediction over the
+  horizon keeps the current mode probabilities (no switching ahead: a mode change
+  is what the next report tells) and gives the mixture's mean and covariance.
+
+Pure functions on frozen values: no clock, the caller passes times.
 """
 
 from __future__ import annotations
 
+import enum
+import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from companion.model.mission import Mission, Prediction
 
 
 @dataclass(frozen=True)
@@ -27,6 +43,7 @@ class Track:
     covariance: np.ndarray
     stamp_s: float
     updates: int = 0
+    modes: Modes | None = None  # the IMM's hypotheses; None for the constant-velocity filter
 
     @classmethod
     def start(
@@ -41,12 +58,59 @@ class Track:
         return cls(np.asarray(position_m, dtype=float), np.zeros(3), cov, float(stamp_s), 1)
 
 
+TrackerKind = Prediction  # the mission's [planner] prediction
+
+
+class Hypothesis(enum.Enum):
+    """The IMM's motion hypotheses, in the order of :attr:`Modes.probabilities`."""
+
+    CONSTANT_VELOCITY = "constant_velocity"
+    MANOEUVRE = "manoeuvre"
+    STATIONARY = "stationary"
+
+
+HYPOTHESES = tuple(Hypothesis)
+
+
+@dataclass(frozen=True)
+class Modes:
+    """The IMM's per-hypothesis estimates: means (M, 6) over [p, v] (m, m/s ENU),
+    covariances (M, 6, 6), probabilities (M,), in :data:`HYPOTHESES` order."""
+
+    means: np.ndarray
+    covariances: np.ndarray
+    probabilities: np.ndarray
+
+
 @dataclass(frozen=True)
 class TrackerConfig:
-    """Process noise: white acceleration of spectral density ``accel_psd`` (m²/s³)."""
+    """Process noise: white acceleration of spectral density ``accel_psd`` (m²/s³).
+
+    For the IMM also the manoeuvring hypothesis's ``manoeuvre_psd`` (m²/s³), the
+    stationary one's position random walk ``stationary_psd`` (m²/s), the rate at
+    which modes switch between reports ``switch_rate_hz`` and the prior mode
+    probabilities of a new track (constant velocity, manoeuvre, stationary).
+    """
 
     accel_psd: float = 0.01
     ground: bool = True  # ground entities stay at z = 0
+    kind: TrackerKind = TrackerKind.CONSTANT_VELOCITY
+    manoeuvre_psd: float = 0.3
+    stationary_psd: float = 0.05
+    switch_rate_hz: float = 0.01
+    prior: tuple[float, float, float] = (0.4, 0.3, 0.3)
+
+    @classmethod
+    def for_mission(cls, mission: Mission) -> TrackerConfig:
+        """The tracker the mission's ``[planner] prediction`` names."""
+        return cls(kind=mission.planner.prediction)
+
+    def __post_init__(self) -> None:
+        values = (self.accel_psd, self.manoeuvre_psd, self.stationary_psd, self.switch_rate_hz)
+        if min(values) < 0.0 or not all(math.isfinite(v) for v in values):
+            raise ValueError(f"tracker noise and switch rate must be finite and ≥ 0, got {values}")
+        if len(self.prior) != len(HYPOTHESES) or min(self.prior) <= 0.0 or abs(sum(self.prior) - 1.0) > 1e-9:
+            raise ValueError(f"prior must be {len(HYPOTHESES)} positive probabilities summing to 1, got {self.prior}")
 
 
 def _f_q(dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
@@ -57,14 +121,105 @@ def _f_q(dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
     return f, qm
 
 
+_STATIONARY_VELOCITY_VAR = 1e-4  # m²/s²: keeps the stationary hypothesis's covariance positive definite
+
+
+def _hypothesis_f_q(hyp: Hypothesis, dt: float, config: TrackerConfig) -> tuple[np.ndarray, np.ndarray]:
+    if hyp is Hypothesis.CONSTANT_VELOCITY:
+        return _f_q(dt, config.accel_psd)
+    if hyp is Hypothesis.MANOEUVRE:
+        return _f_q(dt, config.manoeuvre_psd)
+    f = np.diag([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])
+    qm = np.diag([config.stationary_psd * dt] * 3 + [_STATIONARY_VELOCITY_VAR] * 3)
+    return f, qm
+
+
+def _mixture(means: np.ndarray, covs: np.ndarray, probs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean (…, d) and covariance (…, d, d) of a Gaussian mixture over the first axis of means/covs."""
+    mean = np.einsum("m,m...->...", probs, means)
+    diff = means - mean
+    cov = np.einsum("m,m...ij->...ij", probs, covs + diff[..., :, None] * diff[..., None, :])
+    return mean, cov
+
+
+def _combined(modes: Modes, stamp_s: float, updates: int, ground: bool) -> Track:
+    mean, cov = _mixture(modes.means, modes.covariances, modes.probabilities)
+    cov = 0.5 * (cov + cov.T)
+    if ground:
+        mean[2] = mean[5] = 0.0
+    return Track(mean[:3], mean[3:], cov, stamp_s, updates, modes)
+
+
+def _modes_of(track: Track, config: TrackerConfig) -> Modes:
+    """The track's IMM modes; a track from the constant-velocity filter (or a new one) starts at the prior."""
+    if track.modes is not None:
+        return track.modes
+    x = np.concatenate([track.position_m, track.velocity_m_s])
+    m = len(HYPOTHESES)
+    return Modes(np.tile(x, (m, 1)), np.tile(track.covariance, (m, 1, 1)), np.asarray(config.prior, dtype=float))
+
+
+def _predict_modes(modes: Modes, dt: float, config: TrackerConfig) -> Modes:
+    f, qm = _stacked_f_q(dt, config)
+    means = np.einsum("jab,jb->ja", f, modes.means)
+    covs = f @ modes.covariances @ f.transpose(0, 2, 1) + qm
+    return Modes(means, covs, modes.probabilities)
+
+
 def propagate(track: Track, stamp_s: float, config: TrackerConfig = TrackerConfig()) -> Track:
     """The track predicted forward to ``stamp_s`` (no measurement)."""
     dt = max(float(stamp_s) - track.stamp_s, 0.0)
+    stamp = max(float(stamp_s), track.stamp_s)
+    if config.kind is TrackerKind.IMM:
+        return _combined(_predict_modes(_modes_of(track, config), dt, config), stamp, track.updates, config.ground)
     f, qm = _f_q(dt, config.accel_psd)
     x = np.concatenate([track.position_m, track.velocity_m_s])
     x = f @ x
     cov = f @ track.covariance @ f.T + qm
-    return Track(x[:3], x[3:], cov, max(float(stamp_s), track.stamp_s), track.updates)
+    return Track(x[:3], x[3:], cov, stamp, track.updates)
+
+
+def _stacked_f_q(dt: float, config: TrackerConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Transition and process noise of every hypothesis: (M, 6, 6) each."""
+    pairs = [_hypothesis_f_q(hyp, dt, config) for hyp in HYPOTHESES]
+    return np.array([f for f, _ in pairs]), np.array([q for _, q in pairs])
+
+
+def _imm_update(
+    track: Track, position_m: np.ndarray, position_sigma_m: float, stamp_s: float, config: TrackerConfig
+) -> Track:
+    """One IMM cycle (mix, predict, update, reweigh), every hypothesis at once on stacked arrays."""
+    modes = _modes_of(track, config)
+    m = len(HYPOTHESES)
+    dt = max(float(stamp_s) - track.stamp_s, 0.0)
+    stay = math.exp(-config.switch_rate_hz * dt)
+    pi = np.full((m, m), (1.0 - stay) / (m - 1))
+    np.fill_diagonal(pi, stay)
+    c = pi.T @ modes.probabilities  # (M,) predicted mode probabilities
+    mix = pi * modes.probabilities[:, None] / np.maximum(c, 1e-300)[None, :]  # mix[i, j] = μ_{i|j}
+    x0 = mix.T @ modes.means  # (M, 6): the mixed start of each hypothesis j
+    d = modes.means[None, :, :] - x0[:, None, :]  # (j, i, 6)
+    p0 = np.einsum("ij,iab->jab", mix, modes.covariances) + np.einsum("ij,jia,jib->jab", mix, d, d)
+    f, qm = _stacked_f_q(dt, config)
+    x = np.einsum("jab,jb->ja", f, x0)
+    p = f @ p0 @ f.transpose(0, 2, 1) + qm
+    s = p[:, :3, :3] + np.eye(3) * max(position_sigma_m, 1e-3) ** 2  # (M, 3, 3)
+    y = np.asarray(position_m, dtype=float)[None, :] - x[:, :3]  # (M, 3)
+    gain = np.linalg.solve(s, p[:, :3, :]).transpose(0, 2, 1)  # (M, 6, 3)
+    x = x + np.einsum("jab,jb->ja", gain, y)
+    p = p - gain @ p[:, :3, :]
+    p = 0.5 * (p + p.transpose(0, 2, 1))
+    if config.ground:
+        x[:, 2] = x[:, 5] = 0.0
+    s2 = s[:, :2, :2]  # ground entities: the likelihood of the horizontal innovation
+    det = s2[:, 0, 0] * s2[:, 1, 1] - s2[:, 0, 1] * s2[:, 1, 0]
+    e0, e1 = y[:, 0], y[:, 1]
+    maha = (s2[:, 1, 1] * e0 * e0 - (s2[:, 0, 1] + s2[:, 1, 0]) * e0 * e1 + s2[:, 0, 0] * e1 * e1) / det
+    w = np.log(np.maximum(c, 1e-300)) - 0.5 * (maha + np.log((2.0 * math.pi) ** 2 * det))
+    probs = np.exp(w - w.max())
+    probs = np.maximum(probs / probs.sum(), 1e-6)  # no hypothesis dies for good
+    probs = probs / probs.sum()
+    return _combined(Modes(x, p, probs), stamp_s, track.updates + 1, config.ground)
 
 
 def update(
@@ -75,6 +230,8 @@ def update(
     config: TrackerConfig = TrackerConfig(),
 ) -> Track:
     """Fuse one position report (3,) m ENU with standard deviation σ (m)."""
+    if config.kind is TrackerKind.IMM:
+        return _imm_update(track, position_m, position_sigma_m, max(float(stamp_s), track.stamp_s), config)
     pred = propagate(track, stamp_s, config)
     x = np.concatenate([pred.position_m, pred.velocity_m_s])
     h = np.hstack([np.eye(3), np.zeros((3, 3))])
@@ -111,11 +268,36 @@ class TrackPrediction:
         self.track = track
         self.config = config
 
+    def _per_hypothesis(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position means (M, T, 3) and covariances (M, T, 3, 3) of each hypothesis, and their weights (M,)."""
+        dt = np.clip(np.atleast_1d(np.asarray(t_s, dtype=float)) - self.track.stamp_s, 0.0, None)
+        tr, cfg = self.track, self.config
+        if cfg.kind is TrackerKind.IMM:
+            modes = _modes_of(tr, cfg)
+            hyps, means, covs, probs = HYPOTHESES, modes.means, modes.covariances, modes.probabilities
+        else:
+            x = np.concatenate([tr.position_m, tr.velocity_m_s])
+            hyps, means, covs, probs = (Hypothesis.CONSTANT_VELOCITY,), x[None], tr.covariance[None], np.ones(1)
+        i3, d = np.eye(3), dt[:, None, None]
+        pos, cov = [], []
+        for hyp, x, c in zip(hyps, means, covs, strict=True):
+            if hyp is Hypothesis.STATIONARY:
+                pos.append(np.broadcast_to(x[:3], (dt.size, 3)))
+                cov.append(c[:3, :3] + d * cfg.stationary_psd * i3)
+                continue
+            q = cfg.accel_psd if hyp is Hypothesis.CONSTANT_VELOCITY else cfg.manoeuvre_psd
+            p_pp, p_pv, p_vv = c[:3, :3], c[:3, 3:], c[3:, 3:]
+            pos.append(x[:3] + dt[:, None] * x[3:])
+            # [I dt·I] P [I dt·I]ᵀ + the white-acceleration process noise's position block (see _f_q)
+            cov.append(p_pp + d * (p_pv + p_pv.T) + d**2 * p_vv + d**3 / 3.0 * q * i3)
+        return np.array(pos), np.array(cov), probs
+
     def position_m(self, t_s: np.ndarray) -> np.ndarray:
-        t = np.atleast_1d(np.asarray(t_s, dtype=float)) - self.track.stamp_s
-        return self.track.position_m + np.clip(t, 0.0, None)[:, None] * self.track.velocity_m_s
+        """Predicted position at mission times t: (T,) → (T, 3) m ENU (the mixture's mean for the IMM)."""
+        pos, _, probs = self._per_hypothesis(t_s)
+        return np.einsum("m,mtd->td", probs, pos)
 
     def covariance_m2(self, t_s: np.ndarray) -> np.ndarray:
-        """Position covariance at times t: (T,) → (T, 3, 3) m²."""
-        t = np.atleast_1d(np.asarray(t_s, dtype=float))
-        return np.array([propagate(self.track, ti, self.config).covariance[:3, :3] for ti in t])
+        """Position covariance at times t: (T,) → (T, 3, 3) m² (the mixture's for the IMM)."""
+        pos, cov, probs = self._per_hypothesis(t_s)
+        return _mixture(pos, cov, probs)[1]

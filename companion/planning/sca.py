@@ -47,6 +47,7 @@ from companion.model import radio
 from companion.model.kinematics import KinematicState, transition
 from companion.model.mission import Mission
 from companion.model.radio import Channel
+from companion.planning import uncertainty
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +92,9 @@ class Subproblem:
     ref_m: (P, 3) reference positions at the check points. node_m: (P, N, 3),
     jammer_m: (P, J, 3) predicted positions at the check points' times.
     remaining_bits: (N,). active: number of active intervals (≤ the built size).
+    node_shift_m: (P, N), jammer_shift_m: (P, J) worst-case horizontal shifts
+    (m) of the predictions at the check points (see
+    :mod:`companion.planning.uncertainty`); None for exact positions.
     """
 
     start: KinematicState
@@ -102,6 +106,8 @@ class Subproblem:
     node_power_w: np.ndarray
     jammer_power_w: np.ndarray
     remaining_bits: np.ndarray
+    node_shift_m: np.ndarray | None = None
+    jammer_shift_m: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -164,13 +170,14 @@ class ConvexSubproblem:
 
     def _point_function(self) -> ca.Function:
         """Rows for one check point, as a CasADi Function (see module doc)."""
-        cfg, ch = self.config, self.channel
+        ch = self.channel
         nn, nj, nm = self.n_nodes, self.n_jam, self.n_obs
         alpha = ch.path_loss_exponent
         w, v, ref = ca.SX.sym("w", 3), ca.SX.sym("v", 3), ca.SX.sym("ref", 3)
         nodes, jams = ca.SX.sym("nodes", 3 * nn), ca.SX.sym("jams", 3 * nj)
         ratio, noise = ca.SX.sym("ratio", nn * nj), ca.SX.sym("noise", nn)
         mask, half = ca.SX.sym("mask", nn), ca.SX.sym("half", 4 * nm)
+        thr = ca.SX.sym("thr", nn)  # (1 + rate margin) · the uncertainty scale, per node
         elastic = ca.SX.sym("e")
         dw = w - ref
         s_sym, i_sym = ca.SX.sym("s"), ca.SX.sym("i")
@@ -190,7 +197,7 @@ class ConvexSubproblem:
                 i_up = i_up + ratio[i * nj + j] * l_lin ** (-alpha / 2)
             f_r, fs_r, fi_r = ffun(s_ref, i_ref)
             r_lb = f_r + fs_r * (s_true - s_ref) + fi_r * (i_up - i_ref)
-            rate_rows.append(mask[i] * (r_lb / ch.min_rate_bps - (1.0 + cfg.rate_margin)) + elastic)
+            rate_rows.append(mask[i] * (r_lb / ch.min_rate_bps - thr[i]) + elastic)
             r_lbs.append(mask[i] * r_lb)
         obs = [
             half[4 * m] * w[0] + half[4 * m + 1] * w[1] + half[4 * m + 2] * w[2] - half[4 * m + 3] for m in range(nm)
@@ -202,7 +209,7 @@ class ConvexSubproblem:
             ca.vertcat(*rate_rows) if nn else ca.SX(0, 1),
             ca.vertcat(*r_lbs),
         ]
-        return ca.Function("point", [w, v, ref, nodes, jams, ratio, noise, mask, half, elastic], outs)
+        return ca.Function("point", [w, v, ref, nodes, jams, ratio, noise, mask, half, thr, elastic], outs)
 
     def _build(self) -> None:
         """The subproblem as one SX NLP, variables and constraints stage by stage.
@@ -227,6 +234,7 @@ class ConvexSubproblem:
             "ratio": (nn * nj, 1),
             "noise": (nn, 1),
             "mask": (nn, p_),
+            "thr": (nn, p_),
             "wmask": (nn, p_),
             "half": (4 * nm, p_),
             "sigma": (1, n),
@@ -274,6 +282,7 @@ class ConvexSubproblem:
                 par["noise"],
                 par["mask"][:, c],
                 par["half"][:, c],
+                par["thr"][:, c],
                 e,
             )
             con(spd, -inf, vmax2)
@@ -386,14 +395,29 @@ class ConvexSubproblem:
         times = self.point_times_s()
         active_pts = times <= sp.active * self.h_s + 1e-9
         mask = np.zeros((nn, p))
+        scale = np.ones((nn, p))  # r(nominal) / r(worst case) at the reference
         for i in range(nn):
             if sp.remaining_bits[i] <= 0.0:
                 continue
             rate = radio.expected_rate_bps(
                 ch, ref, sp.node_m[:, i, :], sp.node_power_w[i], sp.jammer_m, sp.jammer_power_w
             )
+            if sp.node_shift_m is not None and sp.jammer_shift_m is not None:
+                worst = uncertainty.worst_rate_bps(
+                    ch,
+                    ref,
+                    sp.node_m[:, i, :],
+                    sp.node_power_w[i],
+                    sp.jammer_m,
+                    sp.jammer_power_w,
+                    sp.node_shift_m[:, i],
+                    sp.jammer_shift_m,
+                )
+                scale[i] = rate / np.maximum(worst, 1e-12)
+                rate = worst
             mask[i] = (rate >= ch.min_rate_bps * (1.0 + 2.0 * cfg.rate_margin)) & active_pts
-        wmask = mask * self.point_weights_s()[None, :] / np.maximum(sp.remaining_bits, 1.0)[:, None]
+        scale = np.where(mask > 0, scale, 1.0)
+        wmask = mask * self.point_weights_s()[None, :] / np.maximum(sp.remaining_bits, 1.0)[:, None] / scale
         ratio = np.array([sp.jammer_power_w[j] / sp.node_power_w[i] for i in range(nn) for j in range(nj)])
         half = np.zeros((4 * nm, p))
         safe = m.planner.safe_distance_m + cfg.obstacle_margin_m
@@ -418,6 +442,7 @@ class ConvexSubproblem:
             "ratio": ratio,
             "noise": ch.noise_w / (sp.node_power_w * ch.beta),
             "mask": mask,
+            "thr": (1.0 + cfg.rate_margin) * scale,
             "wmask": wmask,
             "half": half,
             "sigma": sigma,
@@ -490,6 +515,11 @@ def intervals_for(duration_s: float, mission: Mission, config: ScaConfig) -> int
 #: what was planned before (runs stay independent of their order).
 LADDER_BASE, LADDER_RATIO = 6, 1.35
 _BUILT: dict[tuple, ConvexSubproblem] = {}
+#: Missions (what of a mission the build depends on: the key without the SCA settings and size) whose
+#: builds are kept: a process that flies one mission after another (a campaign's worker) keeps the
+#: last ones and frees the rest. A 5-node mission's ladder is gigabytes of SX graphs and solvers;
+#: keeping every mission's once ran a worker out of memory.
+KEEP_MISSIONS = 2
 
 
 def ladder_size(intervals: int) -> int:
@@ -527,6 +557,12 @@ def subproblem(mission: Mission, intervals: int, config: ScaConfig) -> ConvexSub
         size,
     )
     if key not in _BUILT:
+        kept = list(dict.fromkeys(k[:6] for k in _BUILT))  # in the order first built
+        if key[:6] not in kept and len(kept) >= KEEP_MISSIONS:
+            oldest = set(kept[: len(kept) - KEEP_MISSIONS + 1])
+            for k in [k for k in _BUILT if k[:6] in oldest]:
+                del _BUILT[k]
+            log.debug("dropped the built subproblems of %d earlier mission(s)", len(oldest))
         prob = ConvexSubproblem(mission, size, config)
         log.debug("built a subproblem of %d × %d slots in %.3f s", size, config.interval_slots, prob.build_time_s)
         _BUILT[key] = prob
