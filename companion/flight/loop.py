@@ -435,6 +435,10 @@ class FlightLoop:
         current = self._plan_at(now)
         if tel.position_m is None or tel.velocity_m_s is None or current is None or now < current.t0_s:
             return state, False
+        if now - tel.position_stamp_s > self.cfg.stall_s:
+            # no news of the vehicle (a link going down): an old position is where it was, not where it is;
+            # replanning from there would pull the stream back to it
+            return state, False
         here = current.trajectory.sample(now - current.t0_s)
         e_p = tel.position_m - here.position_m
         e_v = tel.velocity_m_s - here.velocity_m_s

@@ -61,6 +61,7 @@ class Plan:
     lower_bound_s: float
     paper_slots: int
     detail: str = ""
+    margin_dropped: bool = False  # planned without the mission's uncertainty margin: none existed with it
     probes: tuple[tuple[int, int, bool], ...] = field(default=())  # (slots, slots per interval, verified)
     kinematic_limit_s: float | None = None  # the obstacle-aware fastest flight from a start at rest
 
@@ -79,6 +80,7 @@ class Plan:
             "planner": self.planner,
             "status": self.status.value,
             "detail": self.detail,
+            "margin_dropped": self.margin_dropped,
             "slot_s": tr.slot_s,
             "t_s": (self.t0_s + tr.t_s).tolist(),
             "position_m": tr.position_m.tolist(),

@@ -112,6 +112,7 @@ class CfcScaPlanner:
         self.wants_truth = wants_truth  # the oracle: the caller gives it the true motion
         self.fixed_horizon = fixed_horizon  # the paper's protocol: K from the initial path, no time search
         self._warm_count = 0
+        self._sigmas = mission.planner.uncertainty_sigmas  # the margin of the plan being made (see _plan)
 
     # ---------------------------------------------------------------- helpers
     def problem(self, config: ScaConfig, intervals: int) -> ConvexSubproblem:
@@ -146,7 +147,7 @@ class CfcScaPlanner:
 
     def _subproblem(self, req: PlanRequest, prob: ConvexSubproblem, active: int, ref: np.ndarray) -> Subproblem:
         t = req.t0_s + prob.point_times_s()
-        k = self.mission.planner.uncertainty_sigmas
+        k = self._sigmas
         node_shift, jammer_shift = uncertainty.shifts_m(req.nodes, t, k), uncertainty.shifts_m(req.jammers, t, k)
         if not (np.any(node_shift > 0) or np.any(jammer_shift > 0)):  # exact positions (the oracle)
             node_shift = jammer_shift = None
@@ -370,6 +371,7 @@ class CfcScaPlanner:
             lower_bound_s=remaining_lower_bound_s(req),
             paper_slots=paper_slots,
             detail=detail,
+            margin_dropped=self._sigmas < self.mission.planner.uncertainty_sigmas and _uncertain(req),
             probes=tuple(stats["probes"]),
             kinematic_limit_s=stats.get("kinematic_limit_s"),
         )
@@ -383,6 +385,38 @@ class CfcScaPlanner:
         return self._plan(req, refine=False)
 
     def _plan(self, req: PlanRequest, refine: bool) -> Plan:
+        """A cold plan with the mission's uncertainty margin; where none exists with it, one without.
+
+        The margin asks the node to clear the threshold k σ farther away; when that cannot be flown
+        (a corridor narrower than the uncertainty), flying the nominal plan and replanning on fresh
+        reports beats not flying at all. The plan records it (``Plan.margin_dropped``), and warm
+        replans keep it; the next cold plan tries the margin again.
+        """
+        k = self.mission.planner.uncertainty_sigmas
+        if k <= 0.0 or not _uncertain(req):
+            self._sigmas = k
+            return self._plan_at(req, refine, explain=True)
+        t_start = time.perf_counter()
+        self._sigmas = k
+        robust = self._plan_at(req, refine, explain=False)
+        if robust.usable:
+            return robust
+        log.info("%s: no plan with the %.3g σ uncertainty margin (%s); planning without", self.name, k, robust.detail)
+        self._sigmas = 0.0
+        try:
+            nominal = self._plan_at(req, refine, explain=True)
+        finally:
+            self._sigmas = k
+        why = "without the uncertainty margin (none with it)"
+        return replace(
+            nominal,
+            detail=f"{nominal.detail}; {why}" if nominal.detail else why,
+            iterations=robust.iterations + nominal.iterations,
+            solve_time_s=time.perf_counter() - t_start,
+        )
+
+    def _plan_at(self, req: PlanRequest, refine: bool, explain: bool) -> Plan:
+        """The cold plan at the current margin; ``explain``: a failure carries the feasibility evidence."""
         t_start = time.perf_counter()
         cfg = self.coarse
         dt = self.mission.planner.slot_s
@@ -419,7 +453,8 @@ class CfcScaPlanner:
                     if att.feasible:
                         best, best_n, last = self._bisect(req, cfg, att, n_try, n_lo, stats)
         if best is None:
-            why = infeasible_reasons(req, FEASIBILITY_HORIZON_S)  # evidence, when the mission cannot be done
+            # evidence, when the mission cannot be done
+            why = infeasible_reasons(req, FEASIBILITY_HORIZON_S) if explain else []
             detail = "infeasible: " + "; ".join(why) if why else last.reason
             log.warning("%s: no feasible plan (%s)", self.name, detail)
             return self._result(req, last, SolveStatus.FAILED, t_start, stats, path.position_m, paper_slots, detail)
@@ -477,6 +512,7 @@ class CfcScaPlanner:
         plan cold (the flight loop does, with a cold request's lead time).
         """
         t_start = time.perf_counter()
+        self._sigmas = 0.0 if previous.margin_dropped else self.mission.planner.uncertainty_sigmas  # see _plan
         cfg = self.coarse
         elapsed = req.t0_s - previous.t0_s
         remaining_s = previous.trajectory.duration_s - elapsed
@@ -528,6 +564,11 @@ class CfcScaPlanner:
             states[k] = np.concatenate([st.position_m, st.velocity_m_s * factor, st.acceleration_m_s2 * factor**2])
         guess = prob.guess(states, np.zeros((prob.n, 3)))
         return self._sca(req, prob, active, ref, guess, iterations, True, robust)
+
+
+def _uncertain(req: PlanRequest) -> bool:
+    """Whether any node or jammer is a prediction with a covariance (a track), not an exact position."""
+    return any(hasattr(m, "covariance_m2") for m in (*req.nodes, *req.jammers))
 
 
 def _at_rest(req: PlanRequest) -> bool:
