@@ -135,6 +135,7 @@ def test_a_process_keeps_the_builds_of_its_last_missions_only(reference: Mission
 
     from companion.planning import sca
 
+    sca.forget_built()  # as a new process starts: what earlier tests of this worker built does not count
     cfg = sca.ScaConfig(interval_slots=10)
     missions = [
         replace(reference, planner=replace(reference.planner, safe_distance_m=10.0 + k)) for k in range(3)

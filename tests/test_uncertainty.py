@@ -43,17 +43,21 @@ def test_track_covariance_matches_the_filter_and_sigma_is_its_largest_horizontal
     sigma = uncertainty.horizontal_sigma_m([pred], t)[:, 0]
     np.testing.assert_allclose(sigma, [np.sqrt(np.linalg.eigvalsh(c[:2, :2]).max()) for c in expected])
     assert np.all(np.diff(sigma[1:]) > 0)  # it grows over the horizon
-    assert uncertainty.shifts_m([pred], np.array([1e4]), 2.0)[0, 0] == uncertainty.MAX_SHIFT_M
+    assert uncertainty.shifts_m([pred], np.array([1e4]), 2.0, 1e4)[0, 0] == uncertainty.MAX_SHIFT_M
+    held = uncertainty.shifts_m([pred], np.array([2.0, 12.0, 40.0]), 1.0, 2.0)[:, 0]
+    np.testing.assert_allclose(held, uncertainty.horizontal_sigma_m([pred], np.array([2.0, 12.0, 12.0]))[:, 0])
 
 
 def _worst_bits(req: PlanRequest, plan: Plan, k: float) -> np.ndarray:
     """Bits per node with every node and jammer anywhere on its k σ circle (12 directions each), the worst combination
-    slot by slot: brute force, not the planner's line-of-sight geometry."""
+    slot by slot: brute force, not the planner's line-of-sight geometry. σ is the planner's contract: grown up
+    to MARGIN_HORIZON_S ahead of the plan's start, held beyond, each shift capped at MAX_SHIFT_M."""
     tr = plan.trajectory
     t = req.t0_s + tr.t_s[1:]
     w = tr.position_m[1:]
-    ns = np.minimum(k * uncertainty.horizontal_sigma_m(req.nodes, t), uncertainty.MAX_SHIFT_M)
-    js = np.minimum(k * uncertainty.horizontal_sigma_m(req.jammers, t), uncertainty.MAX_SHIFT_M)
+    held = np.minimum(t, req.t0_s + uncertainty.MARGIN_HORIZON_S)
+    ns = np.minimum(k * uncertainty.horizontal_sigma_m(req.nodes, held), uncertainty.MAX_SHIFT_M)
+    js = np.minimum(k * uncertainty.horizontal_sigma_m(req.jammers, held), uncertainty.MAX_SHIFT_M)
     nodes, jams = req.node_positions_m(t), req.jammer_positions_m(t)
     ang = np.linspace(0.0, 2.0 * np.pi, 12, endpoint=False)
     dirs = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], axis=1)

@@ -148,7 +148,8 @@ class CfcScaPlanner:
     def _subproblem(self, req: PlanRequest, prob: ConvexSubproblem, active: int, ref: np.ndarray) -> Subproblem:
         t = req.t0_s + prob.point_times_s()
         k = self._sigmas
-        node_shift, jammer_shift = uncertainty.shifts_m(req.nodes, t, k), uncertainty.shifts_m(req.jammers, t, k)
+        node_shift = uncertainty.shifts_m(req.nodes, t, k, req.t0_s)
+        jammer_shift = uncertainty.shifts_m(req.jammers, t, k, req.t0_s)
         if not (np.any(node_shift > 0) or np.any(jammer_shift > 0)):  # exact positions (the oracle)
             node_shift = jammer_shift = None
         return Subproblem(
@@ -242,7 +243,10 @@ class CfcScaPlanner:
             traj = self._fine(req, prob, sol, active)
             bits = expected_bits(req, traj)
             bad = violations(self.mission, traj)
-            short = np.flatnonzero(bits < req.remaining_bits * (1 - 1e-9))
+            # with the uncertainty margin the data must be in even at the worst case (see uncertainty.py)
+            margin = self._sigmas > 0.0 and _uncertain(req)
+            counted = uncertainty.worst_case_bits(req, traj, self._sigmas) if margin else bits
+            short = np.flatnonzero(counted < req.remaining_bits * (1 - 1e-9))
             feasible = not bad and short.size == 0
             converged = abs(prev_obj - sol.objective) <= cfg.tolerance * max(1.0, abs(sol.objective))
             if bad:

@@ -18,9 +18,17 @@ in both distances, so the worst case along the line of sight is exact for the
 given ``k σ`` ball, needs no sampling and keeps the subproblem convex (scale is
 a parameter fixed at the reference, like the rest of the linearisation).
 
-A shift is capped at :data:`MAX_SHIFT_M`: an entity not heard of for long
-would otherwise blow its margin up until no plan remains; beyond the cap the
-replanning on fresh reports is what protects the flight. Obstacles are the
+The margin is receding-horizon: σ grows with the prediction's horizon up to
+:data:`MARGIN_HORIZON_S` ahead of the plan's start and is held there beyond it.
+The plan is replanned every period on fresh reports, so the stretch more than
+that far ahead is planned again, with its own margin, long before it is flown;
+a margin grown over the whole horizon (a minute and more) would ask the far
+end of the plan for a corridor tens of metres wider than the one the vehicle
+will face there, and cost mission time for nothing (on the multi-node mission
+it cost 8–11 %). An outage still grows the margin: σ at the held horizon grows
+with the age of the track. A shift is also capped at :data:`MAX_SHIFT_M`: an
+entity not heard of for long would otherwise blow its margin up until no plan
+remains; beyond the cap the replanning on fresh reports protects the flight. Obstacles are the
 mission's (known exactly), so their distances carry no such margin.
 Pure functions: (T,) times, (T, M, 3) ENU metres.
 """
@@ -32,10 +40,13 @@ from collections.abc import Sequence
 import numpy as np
 
 from companion.model import radio
+from companion.model.kinematics import Trajectory
 from companion.model.motion import MotionModel
 from companion.model.radio import Channel
+from companion.planning.scene import PlanRequest
 
 MAX_SHIFT_M = 30.0
+MARGIN_HORIZON_S = 10.0
 
 
 def horizontal_sigma_m(models: Sequence[MotionModel], t_s: np.ndarray) -> np.ndarray:
@@ -56,9 +67,11 @@ def horizontal_sigma_m(models: Sequence[MotionModel], t_s: np.ndarray) -> np.nda
     return out
 
 
-def shifts_m(models: Sequence[MotionModel], t_s: np.ndarray, sigmas: float) -> np.ndarray:
-    """Worst-case shift ``min(k σ, MAX_SHIFT_M)`` of each model at times t: (T, M) m."""
-    return np.minimum(sigmas * horizontal_sigma_m(models, t_s), MAX_SHIFT_M)
+def shifts_m(models: Sequence[MotionModel], t_s: np.ndarray, sigmas: float, t0_s: float) -> np.ndarray:
+    """Worst-case shift ``min(k σ(min(t, t0 + MARGIN_HORIZON_S)), MAX_SHIFT_M)`` of each model at times t
+    of a plan starting at ``t0_s``: (T, M) m."""
+    held = np.minimum(np.atleast_1d(np.asarray(t_s, dtype=float)), t0_s + MARGIN_HORIZON_S)
+    return np.minimum(sigmas * horizontal_sigma_m(models, held), MAX_SHIFT_M)
 
 
 def displaced(uav_m: np.ndarray, entity_m: np.ndarray, shift_m: np.ndarray, away: bool) -> np.ndarray:
@@ -95,3 +108,24 @@ def worst_rate_bps(
     node_w = displaced(uav_m, node_m[:, None, :], node_shift_m[:, None], away=True)[:, 0, :]
     jam_w = displaced(uav_m, jammer_m, jammer_shift_m, away=False) if jammer_m.size else jammer_m
     return radio.expected_rate_bps(channel, uav_m, node_w, node_power_w, jam_w, jammer_power_w)
+
+
+def worst_case_bits(req: PlanRequest, traj: Trajectory, sigmas: float) -> np.ndarray:
+    """Bits per node over slots k = 1..K with every node and jammer shifted to its worst case: (N,) bit.
+
+    The same slot rule as :func:`companion.planning.plan.expected_bits` (a slot counts at its rate
+    where the rate clears r_min), at the worst-case rates of :func:`worst_rate_bps`: what a plan
+    made with the margin must still collect (the planner's verification).
+    """
+    t = req.t0_s + traj.t_s[1:]
+    w = traj.position_m[1:]
+    nodes, jams = req.node_positions_m(t), req.jammer_positions_m(t)
+    node_shift = shifts_m(req.nodes, t, sigmas, req.t0_s)
+    jam_shift = shifts_m(req.jammers, t, sigmas, req.t0_s)
+    out = np.zeros(len(req.mission.nodes))
+    for i in range(out.size):
+        rate = worst_rate_bps(
+            req.channel, w, nodes[:, i, :], req.node_power_w[i], jams, req.jammer_power_w, node_shift[:, i], jam_shift
+        )
+        out[i] = float(np.sum(radio.counted_bits(req.channel, rate)))
+    return out
