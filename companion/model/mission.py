@@ -125,8 +125,8 @@ class PlannerConfig:
     slot_s: float = 0.1
     replan_period_s: float = 1.0
     safe_distance_m: float = 10.0
-    uncertainty_sigmas: float = 2.0  # k: the plan's rate threshold holds with nodes/jammers k σ off (0: off)
-    prediction: Prediction = Prediction.IMM
+    uncertainty_sigmas: float = 0.0  # k: the plan's rate threshold holds with nodes/jammers k σ off (0: off)
+    prediction: Prediction = Prediction.CONSTANT_VELOCITY
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.uncertainty_sigmas) and 0.0 <= self.uncertainty_sigmas <= 5.0):
@@ -419,7 +419,7 @@ def _parse_mission(r: _Reader) -> Mission:
     planner = PlannerConfig()
     if p is not None:
         p.reject_unknown({"slot_s", "replan_period_s", "safe_distance_m", "uncertainty_sigmas", "prediction"})
-        kind = p.string("prediction", Prediction.IMM.value)
+        kind = p.string("prediction", Prediction.CONSTANT_VELOCITY.value)
         try:
             prediction = Prediction(kind)
         except ValueError:
@@ -428,7 +428,7 @@ def _parse_mission(r: _Reader) -> Mission:
             slot_s=p.number("slot_s", 0.1, lo=0.0, strict_lo=True, hi=10.0),
             replan_period_s=p.number("replan_period_s", 1.0, lo=0.0, strict_lo=True),
             safe_distance_m=p.number("safe_distance_m", 10.0, lo=0.0),
-            uncertainty_sigmas=p.number("uncertainty_sigmas", 2.0, lo=0.0, hi=5.0),
+            uncertainty_sigmas=p.number("uncertainty_sigmas", 0.0, lo=0.0, hi=5.0),
             prediction=prediction,
         )
     s = r.table("sensing", optional=True)
