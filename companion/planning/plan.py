@@ -10,23 +10,33 @@ import numpy as np
 from companion.model import radio
 from companion.model.kinematics import Trajectory, rest_to_rest_time_s
 from companion.model.mission import Mission
+from companion.planning import uncertainty
 from companion.planning.sca import SolveStatus
 from companion.planning.scene import PlanRequest
 
 
-def expected_bits(req: PlanRequest, traj: Trajectory) -> np.ndarray:
+def expected_bits(req: PlanRequest, traj: Trajectory, sigmas: float = 0.0) -> np.ndarray:
     """Expected bits per node over slots k = 1..K (DESIGN.md), (N,) bit.
 
     Uses the request's motion models for the node and jammer positions at the
-    slot times t0 + k·slot_s.
+    slot times t0 + k·slot_s. With ``sigmas`` > 0, at the worst-case rates of
+    :func:`companion.planning.uncertainty.worst_rate_bps` (every node and jammer
+    shifted k σ to its worst side): what a plan made with the margin must still collect.
     """
     t = req.t0_s + traj.t_s[1:]
     w = traj.position_m[1:]
     nodes = req.node_positions_m(t)
     jams = req.jammer_positions_m(t)
+    if sigmas > 0.0:
+        node_shift = uncertainty.shifts_m(req.nodes, t, sigmas, req.t0_s)
+        jam_shift = uncertainty.shifts_m(req.jammers, t, sigmas, req.t0_s)
     out = np.zeros(len(req.mission.nodes))
     for i in range(len(out)):
-        r = radio.expected_rate_bps(req.channel, w, nodes[:, i, :], req.node_power_w[i], jams, req.jammer_power_w)
+        args = (req.channel, w, nodes[:, i, :], req.node_power_w[i], jams, req.jammer_power_w)
+        if sigmas > 0.0:
+            r = uncertainty.worst_rate_bps(*args, node_shift[:, i], jam_shift)
+        else:
+            r = radio.expected_rate_bps(*args)
         out[i] = float(np.sum(radio.counted_bits(req.channel, r)))
     return out
 

@@ -245,7 +245,7 @@ class CfcScaPlanner:
             bad = violations(self.mission, traj)
             # with the uncertainty margin the data must be in even at the worst case (see uncertainty.py)
             margin = self._sigmas > 0.0 and _uncertain(req)
-            counted = uncertainty.worst_case_bits(req, traj, self._sigmas) if margin else bits
+            counted = expected_bits(req, traj, self._sigmas) if margin else bits
             short = np.flatnonzero(counted < req.remaining_bits * (1 - 1e-9))
             feasible = not bad and short.size == 0
             converged = abs(prev_obj - sol.objective) <= cfg.tolerance * max(1.0, abs(sol.objective))

@@ -541,26 +541,27 @@ def ladder_sizes(up_to: int) -> list[int]:
 def subproblem(mission: Mission, intervals: int, config: ScaConfig) -> ConvexSubproblem:
     """The built subproblem of the ladder size for ``intervals`` (built once per process).
 
-    Keyed by what the build depends on: limits, radio, planner settings,
-    obstacles, the numbers of nodes and jammers, the grid — not positions,
-    powers or motion, which are parameters.
+    Keyed by what the build depends on: limits, radio, the planner's grid and
+    safety settings, obstacles, the numbers of nodes and jammers, the SCA
+    settings — not positions, powers, motion, the tracker or the uncertainty
+    margin, which are parameters.
     """
     size = ladder_size(intervals)
-    key = (
+    pl = mission.planner  # not its tracker or uncertainty margin: those change parameters, not the build
+    shape = (
         mission.uav,
         mission.radio,
-        mission.planner,
+        (pl.slot_s, pl.replan_period_s, pl.safe_distance_m),
         mission.obstacles,
         len(mission.nodes),
         len(mission.jammers),
-        config,
-        size,
     )
+    key = (shape, config, size)
     if key not in _BUILT:
-        kept = list(dict.fromkeys(k[:6] for k in _BUILT))  # in the order first built
-        if key[:6] not in kept and len(kept) >= KEEP_MISSIONS:
+        kept = list(dict.fromkeys(k[0] for k in _BUILT))  # the shapes built, in the order first built
+        if shape not in kept and len(kept) >= KEEP_MISSIONS:
             oldest = set(kept[: len(kept) - KEEP_MISSIONS + 1])
-            for k in [k for k in _BUILT if k[:6] in oldest]:
+            for k in [k for k in _BUILT if k[0] in oldest]:
                 del _BUILT[k]
             log.debug("dropped the built subproblems of %d earlier mission(s)", len(oldest))
         prob = ConvexSubproblem(mission, size, config)

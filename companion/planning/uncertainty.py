@@ -40,10 +40,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from companion.model import radio
-from companion.model.kinematics import Trajectory
 from companion.model.motion import MotionModel
 from companion.model.radio import Channel
-from companion.planning.scene import PlanRequest
 
 MAX_SHIFT_M = 30.0
 MARGIN_HORIZON_S = 10.0
@@ -108,24 +106,3 @@ def worst_rate_bps(
     node_w = displaced(uav_m, node_m[:, None, :], node_shift_m[:, None], away=True)[:, 0, :]
     jam_w = displaced(uav_m, jammer_m, jammer_shift_m, away=False) if jammer_m.size else jammer_m
     return radio.expected_rate_bps(channel, uav_m, node_w, node_power_w, jam_w, jammer_power_w)
-
-
-def worst_case_bits(req: PlanRequest, traj: Trajectory, sigmas: float) -> np.ndarray:
-    """Bits per node over slots k = 1..K with every node and jammer shifted to its worst case: (N,) bit.
-
-    The same slot rule as :func:`companion.planning.plan.expected_bits` (a slot counts at its rate
-    where the rate clears r_min), at the worst-case rates of :func:`worst_rate_bps`: what a plan
-    made with the margin must still collect (the planner's verification).
-    """
-    t = req.t0_s + traj.t_s[1:]
-    w = traj.position_m[1:]
-    nodes, jams = req.node_positions_m(t), req.jammer_positions_m(t)
-    node_shift = shifts_m(req.nodes, t, sigmas, req.t0_s)
-    jam_shift = shifts_m(req.jammers, t, sigmas, req.t0_s)
-    out = np.zeros(len(req.mission.nodes))
-    for i in range(out.size):
-        rate = worst_rate_bps(
-            req.channel, w, nodes[:, i, :], req.node_power_w[i], jams, req.jammer_power_w, node_shift[:, i], jam_shift
-        )
-        out[i] = float(np.sum(radio.counted_bits(req.channel, rate)))
-    return out
