@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import sys
 import threading
 import time
 import uuid
@@ -27,11 +28,16 @@ from companion.model.signing import SigningKey
 from companion.planning.corridor import boundary_at_altitude
 from companion.planning.faulty import PLANNER_FAULTS, FaultyPlanner
 from companion.planning.planners import make_planner
-from companion.planning.prediction import propagate
+from companion.planning.prediction import TrackPrediction
 
 log = logging.getLogger(__name__)
 
 UAV_ID = "uav1"
+
+
+#: How often the loop's series (speed, data, rates, tracks, counters) are recorded, s; the vehicle's telemetry is
+#: recorded at every sample (``world/uav/pose``).
+SERIES_PERIOD_S = 0.4
 
 
 class Sink:
@@ -67,8 +73,8 @@ class Sink:
         self.rec.time(now - self.epoch_s, now, now - start if start is not None else None)
 
     def on_position(self, position_m: np.ndarray, velocity_m_s: np.ndarray, now: float) -> None:
-        self._time(now)
-        self.rec.uav_pose(position_m, velocity_m_s)
+        start = self.mission_start_s
+        self.rec.uav_pose(position_m, velocity_m_s, now - self.epoch_s, now, now - start if start is not None else None)
         if self._last_vel is not None:
             dt = now - self._last_vel[0]
             if 0.0 < dt < 1.0:
@@ -91,7 +97,7 @@ class Sink:
         elif what == "status":
             self._status(v["loop"], v["now"])
         elif what == "tick" and now >= self._next_series:
-            self._next_series = now + 0.2
+            self._next_series = now + SERIES_PERIOD_S
             self._series(v["loop"])
 
     def _series(self, loop: FlightLoop) -> None:
@@ -115,7 +121,7 @@ class Sink:
         for key, track in self.ingest.tracks.items():
             self.rec.points(f"world/tracks/{key}", track.position_m, (255, 255, 255), radius=2.0)
             # the prediction's horizontal 1σ now (m): it grows while no report comes (an outage)
-            cov = propagate(track, time.time(), self.ingest.tracker).covariance[:2, :2]
+            cov = TrackPrediction(track, self.ingest.tracker).moments(np.array([time.time()]))[1][0, :2, :2]
             sigma_m = float(np.sqrt(np.linalg.eigvalsh(cov).max()))
             self.rec.scalar(f"track_sigma_m/{key}", sigma_m)
             if loop.stats.mission_start_s is not None:
@@ -213,6 +219,9 @@ def run(
     """
     import zenoh
 
+    # the setpoint thread waits for the interpreter's lock while the loop and the planner run Python: switch
+    # every 1 ms rather than 5 so its wait stays short (companion.flight.stream)
+    sys.setswitchinterval(min(sys.getswitchinterval(), 0.001))
     out_dir.mkdir(parents=True, exist_ok=True)
     journal_path = out_dir / journal.FILE_NAME
     resumed: journal.JournalState | None = None

@@ -18,6 +18,11 @@ REFERENCE = MISSIONS / "reference.toml"
 
 #: How far a vehicle following a plan may stray past the altitude band, m (the autopilot's tracking, not the plan).
 ALT_TRACKING_M = 0.5
+#: The longest gap allowed in the setpoint stream, ms: half the shortest stream-loss timeout of the autopilots
+#: flown (PX4's COM_OF_LOSS_T, 1 s by default; ArduPilot's GUID_TIMEOUT is 3 s), so neither ever sees the stream
+#: lost. The stream has a thread of its own (companion.flight.stream), but on a host loaded past its cores (two
+#: flights side by side on two cores) it still waits for a CPU: 0.34 s was seen under three flights' load.
+MAX_GAP_MS = 500.0
 
 
 def run_sitl(
@@ -54,7 +59,7 @@ def truth_rows(out: Path) -> list[dict]:
     return [json.loads(line) for line in (out / "truth.jsonl").read_text().splitlines()]
 
 
-def check_flight(out: Path, mission_path: Path = REFERENCE, max_gap_ms: float = 200.0) -> dict:
+def check_flight(out: Path, mission_path: Path = REFERENCE, max_gap_ms: float = MAX_GAP_MS) -> dict:
     """Data, end point, obstacles, geofence, altitude and the setpoint stream, from truth.jsonl."""
     mission = mission_dict(mission_path)
     summary = json.loads((out / "summary.json").read_text())

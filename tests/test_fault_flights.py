@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import MISSIONS
-from flights import check_flight, run_sitl, truth_rows
+from flights import MAX_GAP_MS, check_flight, run_sitl, truth_rows
 
 from companion.model.faults import FaultSpec
 
@@ -81,7 +81,7 @@ def test_planner_stall_is_re_anchored(tmp_path: Path) -> None:
 
 def test_companion_killed_and_restarted_carries_on(tmp_path: Path) -> None:
     out, summary = fly(tmp_path, "companion-kill@25s")
-    check_flight(out, max_gap_ms=200.0)  # (the restarted companion's own stream)
+    check_flight(out, max_gap_ms=MAX_GAP_MS)  # (the restarted companion's own stream)
     response = summary["faults"][0]["response"]
     assert response["resumed"] and response["attached_in_air"]
     assert response["journal"]["resumed_records"] > 10

@@ -74,7 +74,7 @@ def test_a_recording_stops_cleanly_when_the_disk_runs_short(tmp_path: Path) -> N
         if k == 300:
             free["bytes"] = 10**8  # the disk fills while flying
         rec.time(k * 0.02, T0 + k * 0.02)
-        rec.uav_pose(np.array([k, 0.0, 10.0]))
+        rec.uav_pose(np.array([k, 0.0, 10.0]), np.zeros(3), k * 0.02, T0 + k * 0.02)
     rec.close()
     assert rec.stopped_low_disk
     poses = sum(

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import MISSIONS
-from flights import check_flight, run_sitl, truth_rows, wait_mission_time
+from flights import MAX_GAP_MS, check_flight, run_sitl, truth_rows, wait_mission_time
 
 from companion import autopilot_sitl
 from companion.flight.autopilots import AutopilotKind
@@ -121,7 +121,7 @@ def test_setpoints_stopping_mid_flight(kind: str, tmp_path: Path) -> None:
     assert pos[during][:, 2].min() > alt0 - allowed_m, (alt0, pos[during][:, 2].min(), vz0)
     # the companion noticed, recovered from where the vehicle was and completed with all data
     assert code == 0, stdout + log_of(out)
-    summary = check_flight(out, max_gap_ms=(freeze["cont_wall_s"] - freeze["stop_wall_s"]) * 1e3 + 200.0)
+    summary = check_flight(out, max_gap_ms=(freeze["cont_wall_s"] - freeze["stop_wall_s"]) * 1e3 + MAX_GAP_MS)
     assert summary["recoveries"] >= 1 and summary["completed"]
     assert "recovering" in log_of(out)
 

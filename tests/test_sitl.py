@@ -76,8 +76,11 @@ def test_report_refuses_what_is_not_a_recording(tmp_path: Path) -> None:
         assert run.stderr.count("\n") == 1 and str(target) in run.stderr
 
 
+FLOOD = 10_000
+
+
 def hostile(out: Path) -> None:
-    """While the UAV flies: 1 000 malformed reports, then 2 000 reports/s for 5 s."""
+    """While the UAV flies: 1 000 malformed reports, then a flood of 10 000 at up to 2 000 reports/s."""
     import zenoh
 
     cfg = out / "zenoh-hub.json5"
@@ -106,9 +109,8 @@ def hostile(out: Path) -> None:
     ]
     for i in range(1000):
         node.put(bad[i % len(bad)])
-    t_end = time.monotonic() + 5.0
     k = 0
-    while time.monotonic() < t_end:  # 2 000 reports per second: plausible JSON, wrong places
+    while k < FLOOD:  # at most 2 000 reports per second (fewer on a loaded host): plausible JSON, wrong places
         for _ in range(20):
             payload = {"id": "n1" if k % 2 else "j1", "stamp_s": time.time(), "position_m": [900.0 + k % 50, 50.0, 0.0]}
             (node if k % 2 else jam).put(json.dumps(payload).encode())
@@ -124,6 +126,6 @@ def test_sitl_survives_malformed_reports_and_a_flood(tmp_path: Path) -> None:
     code, stdout = run_sitl(out, during=hostile)
     assert code == 0, stdout + (out / "companion.log").read_text()
     sent = json.loads((out / "hostile.json").read_text())
-    assert sent["flood"] >= 8000
+    assert sent["flood"] == FLOOD
     summary = check_flight(out)
     assert summary["rejected_reports"] >= sent["malformed"] + 0.95 * sent["flood"]

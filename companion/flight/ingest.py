@@ -305,8 +305,9 @@ class Inbox:
             with self._lock:
                 self.overflow += 1
 
-    def drain(self, ingest: Ingest, now_s: float, limit: int = 5_000) -> int:
-        """Feed up to ``limit`` queued samples to ``ingest``; returns how many."""
+    def drain(self, ingest: Ingest, now_s: float, limit: int = 1_000) -> int:
+        """Feed up to ``limit`` queued samples to ``ingest``; returns how many (the rest wait for the next tick,
+        which keeps a flood of reports from holding up the loop)."""
         with self._lock:
             dropped, self.overflow = self.overflow, 0
         for _ in range(dropped):

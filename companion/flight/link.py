@@ -14,6 +14,7 @@ import logging
 import math
 import os
 import struct
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -118,6 +119,9 @@ class VehicleLink:
         self.signing_key = signing_key  # MAVLink 2 signing: sign all, accept only signed messages
         self.unsigned_rejected = 0
         self._next_persist = -math.inf
+        # the flight loop's setpoint thread sends beside the loop (heartbeats, commands): one message at a time,
+        # or two writers would interleave pymavlink's sequence numbers and signing timestamps
+        self.send_lock = threading.Lock()
 
     def open(self, timeout_s: float = 30.0) -> None:
         """Open the connection; a TCP server that is not listening yet is retried for ``timeout_s``."""
@@ -267,30 +271,34 @@ class VehicleLink:
     # ------------------------------------------------------------- parameters
     def request_param(self, name: str) -> None:
         self.params.pop(name, None)
-        self.conn.mav.param_request_read_send(self.target_system, mavlink.MAV_COMP_ID_AUTOPILOT1, name.encode(), -1)
+        with self.send_lock:
+            self.conn.mav.param_request_read_send(self.target_system, mavlink.MAV_COMP_ID_AUTOPILOT1, name.encode(), -1)
 
     def send_param(self, name: str, value: float, param_type: int) -> None:
         """PARAM_SET; the autopilot answers with PARAM_VALUE (its value after the set)."""
         self.params.pop(name, None)
-        self.conn.mav.param_set_send(
-            self.target_system,
-            mavlink.MAV_COMP_ID_AUTOPILOT1,
-            name.encode(),
-            self._encode_param(value, param_type),
-            param_type,
-        )
+        with self.send_lock:
+            self.conn.mav.param_set_send(
+                self.target_system,
+                mavlink.MAV_COMP_ID_AUTOPILOT1,
+                name.encode(),
+                self._encode_param(value, param_type),
+                param_type,
+            )
 
     # ---------------------------------------------------------------- sending
     def heartbeat(self) -> None:
-        self.conn.mav.heartbeat_send(
-            mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE
-        )
+        with self.send_lock:
+            self.conn.mav.heartbeat_send(
+                mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE
+            )
 
     def command(self, command: int, *params: float) -> None:
         """Send COMMAND_LONG (unused params 0); its ack lands in ``acks[command]``."""
         self.acks.pop(command, None)
         p = [*params] + [0.0] * (7 - len(params))  # ArduPilot SITL traps on NaN where PX4 would ignore it
-        self.conn.mav.command_long_send(self.target_system, mavlink.MAV_COMP_ID_AUTOPILOT1, command, 0, *p)
+        with self.send_lock:
+            self.conn.mav.command_long_send(self.target_system, mavlink.MAV_COMP_ID_AUTOPILOT1, command, 0, *p)
 
     def _profile(self) -> AutopilotProfile:
         if self.profile is None:
@@ -337,16 +345,17 @@ class VehicleLink:
         p = frames.enu_to_ned(np.asarray(position_m) - self.offset_m)
         v = frames.enu_to_ned(velocity_m_s)
         a = frames.enu_to_ned(acceleration_m_s2)
-        self.conn.mav.set_position_target_local_ned_send(
-            time_boot_ms & 0xFFFFFFFF,
-            self.target_system,
-            mavlink.MAV_COMP_ID_AUTOPILOT1,
-            profile.setpoint_frame,
-            profile.setpoint_mask,
-            *p,
-            *v,
-            *a,
-            0.0,
-            0.0,
-        )
+        with self.send_lock:
+            self.conn.mav.set_position_target_local_ned_send(
+                time_boot_ms & 0xFFFFFFFF,
+                self.target_system,
+                mavlink.MAV_COMP_ID_AUTOPILOT1,
+                profile.setpoint_frame,
+                profile.setpoint_mask,
+                *p,
+                *v,
+                *a,
+                0.0,
+                0.0,
+            )
         self.setpoints_sent += 1

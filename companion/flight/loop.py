@@ -39,6 +39,7 @@ from companion.flight.autopilots import FlightMode
 from companion.flight.executor import PlanExecutor, PlanResult, RequestKind, ThreadedExecutor
 from companion.flight.ingest import Ingest
 from companion.flight.link import Telemetry
+from companion.flight.stream import StreamThread
 from companion.model.kinematics import KinematicState
 from companion.model.mission import Mission
 from companion.model.motion import TimeShifted, truth_models
@@ -187,6 +188,9 @@ class Stats:
     report_max_gap_s: float = 0.0  # the longest the loop went without a sample from Zenoh, in flight
     link_outages_s: list[float] = field(default_factory=list)
     attached: bool = False  # a restarted companion that took over a vehicle in the air
+    tick_max_s: float = 0.0  # the longest tick, wall time (s)
+    tick_max_parts_s: dict[str, float] = field(default_factory=dict)  # where its time went
+    stream_errors: int = 0  # beats of the stream thread that raised (run() only)
 
 
 @dataclass(frozen=True)
@@ -258,6 +262,11 @@ class FlightLoop:
         self._link_lost_s: float | None = None  # when the link was last heard, while it is lost
         self._blind_s: float | None = None  # when the last position came, while none comes
         self.resume = resume
+        # run() streams from its own thread (companion.flight.stream); the phases say whether to stream, under
+        # the lock the thread takes to send; tick() alone (the evaluator) streams inline
+        self._lock = threading.Lock()
+        self._streamer: StreamThread | None = None
+        self._want_stream = False
 
     # -------------------------------------------------------------- helpers
     @property
@@ -329,6 +338,18 @@ class FlightLoop:
             self.stats.setpoint_max_jump_m = max(self.stats.setpoint_max_jump_m, jump)
         self._last_setpoint = (np.asarray(p, float), np.asarray(v, float), now)
         self.stats.setpoint_times.append(now)
+
+    def _stream_at(self, now: float) -> None:
+        """The phase streams: inline, or (in :meth:`run`) the stream thread's next beat sends."""
+        self._want_stream = True
+        if self._streamer is None:
+            self._stream(now)
+
+    def beat(self, now: float) -> None:
+        """The stream thread's call: a setpoint if the current phase streams and one is due."""
+        with self._lock:
+            if self._want_stream and self.exit is None:
+                self._stream(now)
 
     def _plan_at(self, t: float) -> Plan | None:
         """The plan the stream follows at time t (the pending one once its start has come)."""
@@ -497,6 +518,7 @@ class FlightLoop:
         return bool(np.linalg.norm(t.position_m - end) <= 2.0 and np.linalg.norm(t.velocity_m_s) < 0.5)
 
     def _step_phase(self, now: float) -> None:
+        self._want_stream = False  # until a phase below streams
         t = self.link.telemetry
         u = self.mission.uav
         since = now - (self._phase_since if self._phase_since is not None else now)
@@ -530,11 +552,11 @@ class FlightLoop:
             elif self.link.acks.get(TAKEOFF_CMD) != ACCEPTED and self._retry(now):
                 self.link.takeoff(u.start_m[2])
         elif self.phase is Phase.PRESTREAM:
-            self._stream(now)
+            self._stream_at(now)
             if since >= self.cfg.prestream_s:
                 self._set_phase(Phase.OFFBOARD, now)
         elif self.phase is Phase.OFFBOARD:
-            self._stream(now)
+            self._stream_at(now)
             if t.in_offboard:
                 self._set_phase(Phase.FLY, now)
             elif self._retry(now):
@@ -553,7 +575,7 @@ class FlightLoop:
                 self._pending_first = True
                 lead = self.lead_s(RequestKind.FIRST)
                 self._send(RequestKind.FIRST, self._request(start, now + lead), None, now)
-            self._stream(now)
+            self._stream_at(now)
             self._maybe_replan(now)
             if not t.in_offboard and since > 1.0:
                 if now - self._last_gap_s <= 10.0 and self.stats.recoveries < self.cfg.max_recoveries:
@@ -721,30 +743,46 @@ class FlightLoop:
         if not self._started:
             self.start(now)
         gap_s = now - self._last_tick if self._last_tick is not None else 0.0
-        stalled = gap_s > self.cfg.stall_s
+        if self._streamer is not None:
+            # a long tick (a burst of reports, a slow recording) is no stall while the stream thread beats on;
+            # a gap in its beats is the whole process stopping
+            stall_s = self._streamer.take_gap()
+        else:
+            stall_s = gap_s
+        stalled = stall_s > self.cfg.stall_s
         if stalled or not self.link.connected(now, 1.5):  # heartbeats come at 1 Hz
             self._last_gap_s = now
         self._last_tick = now
-        if stalled:
-            self._resumed_s = now
+        if gap_s > self.cfg.stall_s:
+            self._resumed_s = now  # the backlog of a gap is still coming in
+        parts = {"poll": time.perf_counter()}
         self.link.poll(now)
+        parts["drain"] = time.perf_counter()
         if self.drain(self.ingest, now):
             if self.stats.mission_start_s is not None and now > self.stats.mission_start_s:
                 gap = now - max(self._last_report_s, self.stats.mission_start_s)
                 self.stats.report_max_gap_s = max(self.stats.report_max_gap_s, gap)
             self._last_report_s = now
-        if now >= self._next_heartbeat:
-            self._next_heartbeat = now + 1.0
-            self.link.heartbeat()
-        self._collect(now)
-        self._watch_telemetry(now)
-        if stalled and self.phase is Phase.FLY and self.stats.recoveries < self.cfg.max_recoveries:
-            self._recover(now, f"the loop stalled for {gap_s:.1f} s")
-        self._step_phase(now)
+        parts["locked"] = time.perf_counter()
+        with self._lock:
+            if now >= self._next_heartbeat:
+                self._next_heartbeat = now + 1.0
+                self.link.heartbeat()
+            self._collect(now)
+            self._watch_telemetry(now)
+            if stalled and self.phase is Phase.FLY and self.stats.recoveries < self.cfg.max_recoveries:
+                self._recover(now, f"the loop stalled for {stall_s:.1f} s")
+            self._step_phase(now)
+        parts["record"] = time.perf_counter()
         if now >= self._next_status:
             self._next_status = now + 1.0 / self.cfg.status_hz
             self.sink("status", loop=self, now=now)
         self.sink("tick", loop=self, now=now)
+        end = time.perf_counter()
+        if end - parts["poll"] > self.stats.tick_max_s:  # the slowest tick and where its time went (diagnostics)
+            self.stats.tick_max_s = end - parts["poll"]
+            marks = [*parts.values(), end]
+            self.stats.tick_max_parts_s = {k: marks[i + 1] - marks[i] for i, k in enumerate(parts)}
 
     def abort(self, now: float) -> None:
         """Operator stop: Hold if flying, then exit."""
@@ -752,17 +790,25 @@ class FlightLoop:
             self.link.hold()
         self._finish(ExitReason.ABORTED, now)
 
-    def run(self, stop: threading.Event, period_s: float = 0.004) -> ExitReason:
-        """Fly on the wall clock until done, the time limit, link loss, or ``stop`` (then Hold and exit)."""
+    def run(self, stop: threading.Event, period_s: float = 0.01) -> ExitReason:
+        """Fly on the wall clock until done, the time limit, link loss, or ``stop`` (then Hold and exit).
+
+        Setpoints go out from a thread of their own (:class:`~companion.flight.stream.StreamThread`) while
+        this one ticks."""
+        self._streamer = StreamThread(self.beat, self.clock, 1.0 / self.cfg.setpoint_hz)
+        self._streamer.start()
         try:
             while self.exit is None:
                 now = self.clock()
                 if stop.is_set():
-                    self.abort(now)
+                    with self._lock:
+                        self.abort(now)
                     break
                 self.tick(now)
                 time.sleep(period_s)
         finally:
+            self._streamer.stop()
+            self.stats.stream_errors = self._streamer.errors
             self.executor.stop()
         assert self.exit is not None
         return self.exit
@@ -803,6 +849,9 @@ class FlightLoop:
             "report_max_gap_s": s.report_max_gap_s,
             "link_outages_s": s.link_outages_s,
             "attached_in_air": s.attached,
+            "tick_max_ms": s.tick_max_s * 1e3,
+            "tick_max_parts_ms": {k: v * 1e3 for k, v in s.tick_max_parts_s.items()},
+            "stream_errors": s.stream_errors,
             "setpoint_jitter_p99_ms": float(np.percentile(np.abs(gaps - 1.0 / self.cfg.setpoint_hz), 99) * 1e3)
             if gaps.size
             else None,

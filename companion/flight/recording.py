@@ -36,6 +36,9 @@ log = logging.getLogger(__name__)
 MIN_FREE_BYTES = 200 * 1024 * 1024
 #: How many ``time()`` calls (one per logged sample) between two free-space checks.
 DISK_CHECK_EVERY = 250
+#: Telemetry samples go to the recording in batches of columns at most this old, s (one log call per sample
+#: cost the companion's loop more than anything else it did).
+POSE_BATCH_S = 0.5
 
 
 class _Stopped:
@@ -106,6 +109,7 @@ class Recorder:
         self.stopped_low_disk = False
         self._ticks = 0
         self._path_flown: list[np.ndarray] = []
+        self._poses: list[tuple[float, float, float | None, np.ndarray, np.ndarray]] = []  # waiting to be sent
 
     def open(self) -> None:
         import rerun as rr
@@ -117,6 +121,7 @@ class Recorder:
 
     def close(self) -> None:
         if self.rec is not None and not isinstance(self.rec, _Stopped):
+            self.flush_poses()
             self.rec.flush()
             self.rec.disconnect()
         self.rec = None
@@ -216,13 +221,52 @@ class Recorder:
             self.rec.log(entity, self.rr.LineStrips3D([np.asarray(points_m)], colors=[color]), static=static)
 
     # ------------------------------------------------------------------- UAV
-    def uav_pose(self, position_m: np.ndarray, velocity_m_s: np.ndarray | None = None) -> None:
-        """The vehicle as the companion hears it (m, m/s ENU): a real flight's only record of where it flew."""
-        extra = [] if velocity_m_s is None else [self.rr.AnyValues(velocity_m_s=np.asarray(velocity_m_s, dtype=float))]
-        self.rec.log("world/uav/pose", self.rr.Points3D([position_m], radii=2.0, colors=[UAV_COLOR]), *extra)
-        if not self._path_flown or np.linalg.norm(position_m - self._path_flown[-1]) > 2.0:
-            # the path so far, re-logged at every 2 m: it ends at the vehicle (about 1.5 MB for a 1 km flight)
-            self._path_flown.append(np.asarray(position_m, dtype=float).copy())
+    def uav_pose(
+        self,
+        position_m: np.ndarray,
+        velocity_m_s: np.ndarray,
+        sim_s: float,
+        wall_s: float,
+        mission_s: float | None = None,
+    ) -> None:
+        """The vehicle as the companion hears it (m, m/s ENU) at its own times (``sim``, ``wall`` and once the
+        mission started ``mission``, s): a real flight's only record of where it flew. One row per sample on
+        ``world/uav/pose``, sent in batches (:data:`POSE_BATCH_S`)."""
+        self._poses.append((sim_s, wall_s, mission_s, np.array(position_m, float), np.array(velocity_m_s, float)))
+        if wall_s - self._poses[0][1] >= POSE_BATCH_S:
+            self.flush_poses()
+
+    def flush_poses(self) -> None:
+        """Send the waiting telemetry samples as columns (the samples before the mission's start without the
+        ``mission`` timeline), and the path flown so far, re-logged at every 2 m (it ends at the vehicle)."""
+        poses, self._poses = self._poses, []
+        if not poses or self.rec is None:
+            return
+        rr = self.rr
+        for timed in (False, True):
+            rows = [p for p in poses if (p[2] is not None) is timed]
+            if not rows:
+                continue
+            indexes = [
+                rr.TimeColumn("sim", duration=[max(r[0], 0.0) for r in rows]),
+                rr.TimeColumn("wall", timestamp=[r[1] for r in rows]),
+            ]
+            if timed:
+                indexes.append(rr.TimeColumn("mission", duration=[r[2] for r in rows]))
+            n = len(rows)
+            columns = [
+                *rr.Points3D.columns(
+                    positions=np.array([r[3] for r in rows]), radii=np.full(n, 2.0), colors=np.tile(UAV_COLOR, (n, 1))
+                ),
+                *rr.AnyValues.columns(velocity_m_s=np.concatenate([r[4] for r in rows])).partition([3] * n),
+            ]
+            self.rec.send_columns("world/uav/pose", indexes=indexes, columns=columns)
+        moved = False
+        for r in poses:
+            if not self._path_flown or np.linalg.norm(r[3] - self._path_flown[-1]) > 2.0:
+                self._path_flown.append(r[3].copy())
+                moved = True
+        if moved:
             self.line("world/uav/path", np.array(self._path_flown), UAV_COLOR)
 
     def scalar(self, name: str, value: float) -> None:

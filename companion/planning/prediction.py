@@ -114,10 +114,13 @@ class TrackerConfig:
 
 
 def _f_q(dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
+    """Transition (6, 6) and white-acceleration process noise (6, 6) of a constant-velocity state over dt s."""
     f = np.eye(6)
-    f[:3, 3:] = dt * np.eye(3)
-    i3 = np.eye(3)
-    qm = np.block([[dt**3 / 3.0 * i3, dt**2 / 2.0 * i3], [dt**2 / 2.0 * i3, dt * i3]]) * q
+    qm = np.zeros((6, 6))
+    pp, pv, vv = q * dt**3 / 3.0, q * dt**2 / 2.0, q * dt
+    for i in range(3):
+        f[i, i + 3] = dt
+        qm[i, i], qm[i, i + 3], qm[i + 3, i], qm[i + 3, i + 3] = pp, pv, pv, vv
     return f, qm
 
 
@@ -254,11 +257,17 @@ def innovation_distance(
     stamp_s: float,
     config: TrackerConfig = TrackerConfig(),
 ) -> float:
-    """Mahalanobis distance of a report from the track's prediction (horizontal)."""
-    pred = propagate(track, stamp_s, config)
-    s = pred.covariance[:2, :2] + np.eye(2) * max(position_sigma_m, 1e-3) ** 2
-    e = np.asarray(position_m, dtype=float)[:2] - pred.position_m[:2]
-    return float(np.sqrt(e @ np.linalg.solve(s, e)))
+    """Mahalanobis distance of a report from the track's prediction (horizontal).
+
+    From the prediction's closed-form moments (:meth:`TrackPrediction.moments`), which equal :func:`propagate`'s:
+    the ingest gates every report with it, a flood of them included, so it stays cheap."""
+    mean, cov = TrackPrediction(track, config).moments(np.array([max(float(stamp_s), track.stamp_s)]))
+    r2 = max(position_sigma_m, 1e-3) ** 2
+    a, b, c, d = cov[0, 0, 0] + r2, cov[0, 0, 1], cov[0, 1, 0], cov[0, 1, 1] + r2
+    e0 = float(position_m[0]) - mean[0, 0]
+    e1 = float(position_m[1]) - mean[0, 1]
+    det = a * d - b * c
+    return float(math.sqrt(max((d * e0 * e0 - (b + c) * e0 * e1 + a * e1 * e1) / det, 0.0)))
 
 
 class TrackPrediction:
@@ -291,6 +300,13 @@ class TrackPrediction:
             # [I dt·I] P [I dt·I]ᵀ + the white-acceleration process noise's position block (see _f_q)
             cov.append(p_pp + d * (p_pv + p_pv.T) + d**2 * p_vv + d**3 / 3.0 * q * i3)
         return np.array(pos), np.array(cov), probs
+
+    def moments(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Predicted position (T, 3) m ENU and its covariance (T, 3, 3) m² at mission times t (T,) s."""
+        pos, cov, probs = self._per_hypothesis(t_s)
+        if probs.size == 1:
+            return pos[0], cov[0]
+        return _mixture(pos, cov, probs)
 
     def position_m(self, t_s: np.ndarray) -> np.ndarray:
         """Predicted position at mission times t: (T,) → (T, 3) m ENU (the mixture's mean for the IMM)."""
