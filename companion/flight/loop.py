@@ -221,7 +221,7 @@ class FlightLoop:
         executor: PlanExecutor | None = None,
         resume: Resume | None = None,
     ) -> None:
-        self.mission, self.link, self.ingest, self.drain, self.sink = mission, link, ingest, drain, sink
+        self.mission, self.link, self.ingest, self.drain, self._sink = mission, link, ingest, drain, sink
         self.cfg = config
         self.clock = clock
         self.planner = planner
@@ -267,8 +267,18 @@ class FlightLoop:
         self._lock = threading.Lock()
         self._streamer: StreamThread | None = None
         self._want_stream = False
+        # while the lock is held, what goes to the sink (recording, Zenoh) waits for its release: a plan's
+        # recording took 0.3-0.4 s on a loaded host, and the stream thread waits for the lock
+        self._deferred: list[tuple[str, dict[str, Any]]] | None = None
 
     # -------------------------------------------------------------- helpers
+    def sink(self, what: str, **values: Any) -> None:
+        """Tell the sink (at once, or once the lock is released: see ``_deferred``)."""
+        if self._deferred is not None:
+            self._deferred.append((what, values))
+        else:
+            self._sink(what, **values)
+
     @property
     def mission_over(self) -> bool:
         """The mission has ended (completed, timed out or aborted); landing may still follow."""
@@ -359,11 +369,16 @@ class FlightLoop:
         return self.plan
 
     # ---------------------------------------------------------------- plans
-    def _collect(self, now: float) -> None:
+    def _checked(self, now: float) -> list[tuple[PlanResult, list[str]]]:
+        """The finished requests and the safety gate's findings on each usable plan (pure: outside the lock)."""
+        out = []
         for result in self.executor.collect(now):
-            self._take(result, now)
+            plan = result.plan
+            out.append((result, self._safe(plan) if plan is not None and plan.usable else []))
+        return out
 
-    def _take(self, result: PlanResult, now: float) -> None:
+    def _take(self, result: PlanResult, now: float, bad: list[str]) -> None:
+        """Adopt, re-time, re-anchor or drop a finished request; ``bad``: the safety gate's findings."""
         kind, req, plan = result.kind, result.request, result.plan
         if self._request_generation.pop(id(req), self._generation) != self._generation:
             self.stats.stale_plans += 1  # asked for before a recovery: the vehicle is elsewhere now
@@ -394,7 +409,6 @@ class FlightLoop:
             elif kind is RequestKind.WARM and plan is not None and self.plan is not None:
                 self._submit(RequestKind.COLD, now, None)  # the warm start failed: plan from scratch now
             return
-        bad = self._safe(plan)
         if bad:
             self.stats.replans_rejected += 1
             self.sink("event", text=f"{kind.value} plan unsafe, not sent: {bad[0]}", level="WARN")
@@ -763,17 +777,26 @@ class FlightLoop:
                 gap = now - max(self._last_report_s, self.stats.mission_start_s)
                 self.stats.report_max_gap_s = max(self.stats.report_max_gap_s, gap)
             self._last_report_s = now
+        parts["check"] = time.perf_counter()
+        results = self._checked(now)
         parts["locked"] = time.perf_counter()
         with self._lock:
-            if now >= self._next_heartbeat:
-                self._next_heartbeat = now + 1.0
-                self.link.heartbeat()
-            self._collect(now)
-            self._watch_telemetry(now)
-            if stalled and self.phase is Phase.FLY and self.stats.recoveries < self.cfg.max_recoveries:
-                self._recover(now, f"the loop stalled for {stall_s:.1f} s")
-            self._step_phase(now)
+            self._deferred = []
+            try:
+                if now >= self._next_heartbeat:
+                    self._next_heartbeat = now + 1.0
+                    self.link.heartbeat()
+                for result, bad in results:
+                    self._take(result, now, bad)
+                self._watch_telemetry(now)
+                if stalled and self.phase is Phase.FLY and self.stats.recoveries < self.cfg.max_recoveries:
+                    self._recover(now, f"the loop stalled for {stall_s:.1f} s")
+                self._step_phase(now)
+            finally:
+                deferred, self._deferred = self._deferred, None
         parts["record"] = time.perf_counter()
+        for what, values in deferred:
+            self._sink(what, **values)
         if now >= self._next_status:
             self._next_status = now + 1.0 / self.cfg.status_hz
             self.sink("status", loop=self, now=now)

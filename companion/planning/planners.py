@@ -382,13 +382,15 @@ class CfcScaPlanner:
 
     # ------------------------------------------------------------------- API
     def plan(self, req: PlanRequest) -> Plan:
-        return self._plan(req, refine=True)
+        return self._plan(req, refine=True, explain=True)
 
     def plan_cold(self, req: PlanRequest) -> Plan:
-        """A cold replan in flight: the coarse search only (the fine grid takes seconds)."""
-        return self._plan(req, refine=False)
+        """A cold replan in flight: the coarse search only (the fine grid takes seconds), and no feasibility
+        evidence when it fails: the loop keeps flying the current plan and acts on the evidence of a first plan
+        only (a five-node flight spent most of its time computing evidence for failed cold replans)."""
+        return self._plan(req, refine=False, explain=False)
 
-    def _plan(self, req: PlanRequest, refine: bool) -> Plan:
+    def _plan(self, req: PlanRequest, refine: bool, explain: bool) -> Plan:
         """A cold plan with the mission's uncertainty margin; where none exists with it, one without.
 
         The margin asks the node to clear the threshold k σ farther away; when that cannot be flown
@@ -399,7 +401,7 @@ class CfcScaPlanner:
         k = self.mission.planner.uncertainty_sigmas
         if k <= 0.0 or not _uncertain(req):
             self._sigmas = k
-            return self._plan_at(req, refine, explain=True)
+            return self._plan_at(req, refine, explain=explain)
         t_start = time.perf_counter()
         self._sigmas = k
         robust = self._plan_at(req, refine, explain=False)
@@ -408,7 +410,7 @@ class CfcScaPlanner:
         log.info("%s: no plan with the %.3g σ uncertainty margin (%s); planning without", self.name, k, robust.detail)
         self._sigmas = 0.0
         try:
-            nominal = self._plan_at(req, refine, explain=True)
+            nominal = self._plan_at(req, refine, explain=explain)
         finally:
             self._sigmas = k
         why = "without the uncertainty margin (none with it)"
