@@ -114,7 +114,9 @@ def probe(url: str, home_amsl_m: float) -> dict:
     out["heartbeat"] = (p.autopilot, p.vehicle_type)
     out["streams_hz"] = {k: round(p.counts.get(k, 0) / listened, 1) for k in STREAMS}
     p.m.mav.param_request_read_send(p.target, 1, b"COM_OF_LOSS_T", -1)
-    p.pump(1.0)
+    end = time.monotonic() + 5.0  # the reply, not a fixed wait: on a loaded host it can take over a second
+    while "COM_OF_LOSS_T" not in p.params and time.monotonic() < end:
+        p.pump(0.1)
     out["COM_OF_LOSS_T"] = p.params.get("COM_OF_LOSS_T")
     out["offboard_without_stream"] = p.command(mavlink.MAV_CMD_DO_SET_MODE, *OFFBOARD)
     p.pump(1.5)
@@ -132,7 +134,9 @@ def probe(url: str, home_amsl_m: float) -> dict:
     results = out.pop("arm_results")
     out["arm_accepted"] = results[-1]
     out["arm_refusals"] = results[:-1]  # PX4 while its estimator settles: listed, not compared
-    p.pump(0.5)
+    end = time.monotonic() + 3.0  # armed shows in the next HEARTBEAT: PX4 sends them at 1 Hz
+    while not p.armed and time.monotonic() < end:
+        p.pump(0.1)
     out["armed"] = p.armed
     out["takeoff"] = p.command(mavlink.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 6), home_amsl_m + 10.0)
     end = time.monotonic() + 40.0
@@ -143,7 +147,9 @@ def probe(url: str, home_amsl_m: float) -> dict:
     hold = (0.0, 0.0, -10.0)
     p.pump(1.5, hold)  # the pre-stream
     out["offboard_with_stream"] = p.command(mavlink.MAV_CMD_DO_SET_MODE, *OFFBOARD, setpoint=hold)
-    p.pump(1.0, hold)
+    end = time.monotonic() + 3.0  # the mode shows in the next HEARTBEAT (1 Hz), the stream going on meanwhile
+    while p.mode != OFFBOARD[1:] and time.monotonic() < end:
+        p.pump(0.1, hold)
     out["mode_offboard"] = p.mode
     t_stop = time.monotonic()
 
