@@ -121,7 +121,7 @@ class Sink:
         for key, track in self.ingest.tracks.items():
             self.rec.points(f"world/tracks/{key}", track.position_m, (255, 255, 255), radius=2.0)
             # the prediction's horizontal 1σ now (m): it grows while no report comes (an outage)
-            cov = TrackPrediction(track, self.ingest.tracker).moments(np.array([time.time()]))[1][0, :2, :2]
+            cov = TrackPrediction(track, self.ingest.tracker).covariance_m2(np.array([time.time()]))[0, :2, :2]
             sigma_m = float(np.sqrt(np.linalg.eigvalsh(cov).max()))
             self.rec.scalar(f"track_sigma_m/{key}", sigma_m)
             if loop.stats.mission_start_s is not None:

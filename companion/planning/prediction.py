@@ -188,6 +188,15 @@ def _stacked_f_q(dt: float, config: TrackerConfig) -> tuple[np.ndarray, np.ndarr
     return np.array([f for f, _ in pairs]), np.array([q for _, q in pairs])
 
 
+def _horizontal_mahalanobis2(s2: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Squared Mahalanobis distance eᵀ S⁻¹ e and det S of innovations e (..., 2) m with covariances S (..., 2, 2) m²,
+    in closed form (2 × 2: cheaper than a solve for every report)."""
+    a, b, c, d = s2[..., 0, 0], s2[..., 0, 1], s2[..., 1, 0], s2[..., 1, 1]
+    e0, e1 = e[..., 0], e[..., 1]
+    det = a * d - b * c
+    return (d * e0 * e0 - (b + c) * e0 * e1 + a * e1 * e1) / det, det
+
+
 def _imm_update(
     track: Track, position_m: np.ndarray, position_sigma_m: float, stamp_s: float, config: TrackerConfig
 ) -> Track:
@@ -214,10 +223,7 @@ def _imm_update(
     p = 0.5 * (p + p.transpose(0, 2, 1))
     if config.ground:
         x[:, 2] = x[:, 5] = 0.0
-    s2 = s[:, :2, :2]  # ground entities: the likelihood of the horizontal innovation
-    det = s2[:, 0, 0] * s2[:, 1, 1] - s2[:, 0, 1] * s2[:, 1, 0]
-    e0, e1 = y[:, 0], y[:, 1]
-    maha = (s2[:, 1, 1] * e0 * e0 - (s2[:, 0, 1] + s2[:, 1, 0]) * e0 * e1 + s2[:, 0, 0] * e1 * e1) / det
+    maha, det = _horizontal_mahalanobis2(s[:, :2, :2], y[:, :2])  # ground entities: the horizontal likelihood
     w = np.log(np.maximum(c, 1e-300)) - 0.5 * (maha + np.log((2.0 * math.pi) ** 2 * det))
     probs = np.exp(w - w.max())
     probs = np.maximum(probs / probs.sum(), 1e-6)  # no hypothesis dies for good
@@ -261,13 +267,10 @@ def innovation_distance(
 
     From the prediction's closed-form moments (:meth:`TrackPrediction.moments`), which equal :func:`propagate`'s:
     the ingest gates every report with it, a flood of them included, so it stays cheap."""
-    mean, cov = TrackPrediction(track, config).moments(np.array([max(float(stamp_s), track.stamp_s)]))
-    r2 = max(position_sigma_m, 1e-3) ** 2
-    a, b, c, d = cov[0, 0, 0] + r2, cov[0, 0, 1], cov[0, 1, 0], cov[0, 1, 1] + r2
-    e0 = float(position_m[0]) - mean[0, 0]
-    e1 = float(position_m[1]) - mean[0, 1]
-    det = a * d - b * c
-    return float(math.sqrt(max((d * e0 * e0 - (b + c) * e0 * e1 + a * e1 * e1) / det, 0.0)))
+    mean, cov = TrackPrediction(track, config).moments(np.array([float(stamp_s)]))  # (no earlier than the track)
+    s2 = cov[0, :2, :2] + np.eye(2) * max(position_sigma_m, 1e-3) ** 2
+    maha, _ = _horizontal_mahalanobis2(s2, np.asarray(position_m, dtype=float)[:2] - mean[0, :2])
+    return float(math.sqrt(max(float(maha), 0.0)))
 
 
 class TrackPrediction:
@@ -315,5 +318,4 @@ class TrackPrediction:
 
     def covariance_m2(self, t_s: np.ndarray) -> np.ndarray:
         """Position covariance at times t: (T,) → (T, 3, 3) m² (the mixture's for the IMM)."""
-        pos, cov, probs = self._per_hypothesis(t_s)
-        return _mixture(pos, cov, probs)[1]
+        return self.moments(t_s)[1]
