@@ -67,3 +67,24 @@ def test_a_corrupt_cache_file_is_ignored_and_recomputed(
 def test_the_cache_can_be_switched_off(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv(plancache.CACHE_ENV, "off")
     assert plancache.cache_dir() is None
+
+
+def test_scoring_reads_the_limit_the_companion_kept(
+    request_without_obstacles: PlanRequest, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """summary.json's kinematic_limit_s comes through the disk cache: a scoring process (``corridor sitl``, an
+    evaluator worker) does not re-solve what the companion kept."""
+    from companion.flight.metrics import summarize
+
+    req = request_without_obstacles
+    _forget(req)
+    computed = kinematic.kinematic_limit(req.mission, req.start.position_m)
+    plancache.keep_kinematic(req)
+    _forget(req)  # as in a fresh process
+
+    def no_solve(*_args, **_kwargs):
+        raise AssertionError("solved again")
+
+    monkeypatch.setattr(kinematic, "_compute", no_solve)
+    summary = summarize(req.mission, [], {"exit": "completed"})
+    assert summary["kinematic_limit_s"] == computed.time_s

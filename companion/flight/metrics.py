@@ -6,8 +6,8 @@ from typing import Any
 
 import numpy as np
 
+from companion.flight.plancache import kinematic_limit
 from companion.model.mission import Mission
-from companion.planning.kinematic import kinematic_limit_s
 from companion.planning.obstacles import clearance_m
 from companion.planning.plan import lower_bound_s
 
@@ -72,7 +72,7 @@ def summarize(mission: Mission, truth: list[dict], companion: dict) -> dict[str,
         "exit": companion.get("exit"),
         "mission_time_s": companion.get("mission_time_s"),
         "lower_bound_s": lower_bound_s(mission),
-        "kinematic_limit_s": kinematic_limit_s(mission),
+        "kinematic_limit_s": kinematic_limit(mission).time_s,
         "bits_required": {n.id: n.data_bits for n in mission.nodes},
         "bits_collected": {n.id: 0.0 for n in mission.nodes},
     }

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.model.mission import Mission
 from companion.planning import kinematic
 from companion.planning.kinematic import KinematicLimit
 from companion.planning.scene import PlanRequest
@@ -44,7 +45,11 @@ def _file(key: str) -> Path | None:
 
 def restore_kinematic(req: PlanRequest) -> bool:
     """Adopt the kinematic limit from ``req``'s start from disk, if it is there and sound."""
-    key = kinematic.cache_key(req.mission, req.start.position_m)
+    return _restore(req.mission, req.start.position_m)
+
+
+def _restore(mission: Mission, start_m: np.ndarray) -> bool:
+    key = kinematic.cache_key(mission, start_m)
     path = _file(key)
     if kinematic.known(key) is not None or path is None or not path.exists():
         return False
@@ -67,7 +72,21 @@ def restore_kinematic(req: PlanRequest) -> bool:
 
 def keep_kinematic(req: PlanRequest) -> None:
     """Write the limit this process computed for ``req``'s start (atomically; errors are logged)."""
-    key = kinematic.cache_key(req.mission, req.start.position_m)
+    _keep(req.mission, req.start.position_m)
+
+
+def kinematic_limit(mission: Mission, start_m: np.ndarray | None = None) -> KinematicLimit:
+    """:func:`companion.planning.kinematic.kinematic_limit` through the disk cache: a process that scores a flight
+    (``corridor sitl``, the evaluator) reads the limit the companion computed rather than re-solving it."""
+    start = np.asarray(mission.uav.start_m if start_m is None else start_m, dtype=float)
+    _restore(mission, start)
+    limit = kinematic.kinematic_limit(mission, start)
+    _keep(mission, start)
+    return limit
+
+
+def _keep(mission: Mission, start_m: np.ndarray) -> None:
+    key = kinematic.cache_key(mission, start_m)
     limit, path = kinematic.known(key), _file(key)
     if limit is None or path is None or path.exists():
         return
