@@ -151,3 +151,25 @@ def test_a_process_keeps_the_builds_of_its_last_missions_only(reference: Mission
     gc.collect()
     assert gone() is None  # the oldest was freed
     assert sca.subproblem(missions[1], 6, cfg) is second
+
+
+@pytest.mark.slow
+def test_the_search_gallops_up_to_the_horizon_the_bisection_down_finds(
+    reference: Mission, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Two ways to the minimum-time horizon agree: galloping up from where the fastest path falls short of the
+    data, and bisecting down from the initial path's horizon; the first probes no horizon past twice the
+    fastest path's, the second probes the initial path's."""
+    from companion.planning import planners
+
+    req = PlanRequest.initial(reference, oracle=True)
+    up = make_planner("cfc-sca-fast", reference).plan(req)
+    monkeypatch.setattr(planners, "GALLOP", ())
+    down = make_planner("cfc-sca-fast", reference).plan(req)
+    assert up.usable and down.usable
+    assert up.mission_time_s == pytest.approx(down.mission_time_s, abs=1e-6)
+    slot_s = reference.planner.slot_s
+    limit_s = up.kinematic_limit_s
+    assert limit_s is not None and not any(p[2] for p in up.probes[:1])  # the fastest path alone is short of data
+    assert max(p[0] for p in up.probes) * slot_s <= 2.0 * limit_s + 1.0
+    assert max(p[0] for p in down.probes) * slot_s > 2.0 * limit_s

@@ -50,6 +50,8 @@ log = logging.getLogger(__name__)
 SHORTEN_EVERY = 5
 #: How far ahead a failed plan looks for evidence that the mission cannot be done (the companion's time limit).
 FEASIBILITY_HORIZON_S = 600.0
+#: The horizons a cold plan probes above the fastest path when that path is short of data, × its duration.
+GALLOP = (1.1, 1.25, 1.5, 2.0)
 
 
 class PlannerError(RuntimeError):
@@ -122,16 +124,25 @@ class CfcScaPlanner:
     def prepare(self, req: PlanRequest) -> float:
         """Build the subproblem a cold plan from ``req`` needs; returns the seconds spent.
 
-        The size is the initial path's K (the paper's), the upper end of the
-        minimum-time search; from a start at rest also the kinematic limit, the
-        search's seed. Building is pure computation but takes seconds, so the
+        From a start at rest: the kinematic limit, the search's seed, and every
+        ladder size up to a little beyond its duration, which the seed's probes,
+        the search near it and the replans along its plan use. Otherwise, or when the seed is no
+        shorter, every size up to the initial path's K (the paper's), the upper
+        end of the search. Building is pure computation but takes seconds, so the
         companion does it before flight.
         """
         t0 = time.perf_counter()
         path = self.initial(req)
-        self.problem(self.coarse, intervals_for(path.slots * self.mission.planner.slot_s, self.mission, self.coarse))
+        top = intervals_for(path.slots * self.mission.planner.slot_s, self.mission, self.coarse)
         if _at_rest(req) and not self.fixed_horizon:  # the seed of the search from a start at rest (seconds of IPOPT)
-            kinematic_limit(self.mission, req.start.position_m)
+            limit = kinematic_limit(self.mission, req.start.position_m)
+            # the seed's probes, the search below it and the first horizon above it (see _kinematic_seed and
+            # _gallop); the sizes of the horizons beyond are built only if the search gets there
+            top = min(top, math.ceil((intervals_for(limit.time_s, self.mission, self.coarse) + 1) * GALLOP[0]))
+        # every ladder size up to there: the probes and the replans use them, and building one costs more than a
+        # solve (built here, before flight, they are off the first plan's critical path)
+        for size in ladder_sizes(top):
+            self.problem(self.coarse, size)
         return time.perf_counter() - t0
 
     def prepare_replans(self, plan: Plan) -> float:
@@ -288,15 +299,23 @@ class CfcScaPlanner:
         return self._sca(req, prob, active, ref, guess, iterations, stop_when_feasible, robust)
 
     def _search(
-        self, req: PlanRequest, cfg: ScaConfig, path_m: np.ndarray, n_hi: int, n_lo: int, stats: dict
+        self,
+        req: PlanRequest,
+        cfg: ScaConfig,
+        path_m: np.ndarray,
+        n_hi: int,
+        n_lo: int,
+        stats: dict,
+        widen: bool = True,
     ) -> tuple[_Attempt | None, int, _Attempt]:
-        """Smallest feasible number of intervals in (n_lo, n_hi], by bisection."""
+        """Smallest feasible number of intervals in (n_lo, n_hi], by bisection; ``widen``: past n_hi too."""
         best: _Attempt | None = None
         best_n = n_hi
         last: _Attempt | None = None
-        for grow in (1.0, 1.3, 1.7):  # the upper end first, widened if the SCA cannot meet it
+        for grow in (1.0, 1.3, 1.7) if widen else (1.0,):  # the upper end first, widened if the SCA cannot meet it
             n = math.ceil(n_hi * grow)
-            att = self._probe(req, cfg, n, path_m, n, cfg.max_iterations, True)
+            # fatrop alone, as the bisection's probes: IPOPT taking over a short horizon runs to its limit
+            att = self._probe(req, cfg, n, path_m, n, cfg.max_iterations, True, False)
             stats["iterations"] += att.iterations
             stats["probes"].append((n * cfg.interval_slots, cfg.interval_slots, att.feasible))
             last = att
@@ -343,13 +362,37 @@ class CfcScaPlanner:
         if n_kin >= n_hi:
             return None
         path = limit.position_at(np.arange(round(limit.time_s / dt) + 1) * dt)
-        for n in (n_kin, n_kin + 1):
-            att = self._probe(req, cfg, n, path, n, cfg.max_iterations, True)
+        for n in (n_kin, n_kin + 1):  # fatrop alone: the tightest horizons, most often short (IPOPT's build costs)
+            att = self._probe(req, cfg, n, path, n, cfg.max_iterations, True, False)
             stats["iterations"] += att.iterations
             stats["probes"].append((n * cfg.interval_slots, cfg.interval_slots, att.feasible))
             if att.feasible:
                 return n, att
+        stats["seed_short_at"] = n_kin + 1  # the fastest path, short of data: the search gallops up from here
         return None
+
+    def _gallop(
+        self, req: PlanRequest, cfg: ScaConfig, path_m: np.ndarray, lo: int, n_hi: int, n_lo: int, stats: dict
+    ) -> tuple[_Attempt | None, int, _Attempt | None]:
+        """Smallest feasible number of intervals above ``lo`` (where the fastest path fell short of data): a few
+        horizons growing from it (:data:`GALLOP`), then bisection below the first feasible one. A minimum-time
+        plan sits near the kinematic limit, so this probes fewer and smaller subproblems than bisecting down from
+        the initial path's horizon; (None, n_hi, last) when none of them is feasible."""
+        last: _Attempt | None = None
+        base = lo
+        for grow in GALLOP:
+            n = max(lo + 1, math.ceil(base * grow))
+            if n >= n_hi:
+                break
+            # fatrop alone, as the bisection's probes: IPOPT taking over a short horizon runs to its limit
+            att = self._probe(req, cfg, n, path_m, n, cfg.max_iterations, True, False)
+            stats["iterations"] += att.iterations
+            stats["probes"].append((n * cfg.interval_slots, cfg.interval_slots, att.feasible))
+            last = att
+            if att.feasible:
+                return self._bisect(req, cfg, att, n, max(lo, n_lo), stats)
+            lo = n
+        return None, n_hi, last
 
     def _result(
         self,
@@ -385,9 +428,10 @@ class CfcScaPlanner:
         return self._plan(req, refine=True, explain=True)
 
     def plan_cold(self, req: PlanRequest) -> Plan:
-        """A cold replan in flight: the coarse search only (the fine grid takes seconds), and no feasibility
-        evidence when it fails: the loop keeps flying the current plan and acts on the evidence of a first plan
-        only (a five-node flight spent most of its time computing evidence for failed cold replans)."""
+        """A cold replan in flight: the coarse search only (the fine grid takes seconds), not widened past the
+        initial path's horizon, and no feasibility evidence when it fails: the loop keeps flying the current plan
+        and acts on the evidence of a first plan only (a five-node flight spent most of its time computing
+        evidence for failed cold replans, then on the widened probes of their searches, the largest subproblems)."""
         return self._plan(req, refine=False, explain=False)
 
     def _plan(self, req: PlanRequest, refine: bool, explain: bool) -> Plan:
@@ -441,7 +485,11 @@ class CfcScaPlanner:
             n_kin, att = seeded
             best, best_n, last = self._bisect(req, cfg, att, n_kin, n_lo, stats)
         else:
-            best, best_n, last = self._search(req, cfg, path.position_m, n_hi, n_lo, stats)
+            # up from where the fastest path fell short of data, or from the lower bound (a moving start)
+            base = stats.get("seed_short_at", n_lo + 1)
+            best, best_n, last = self._gallop(req, cfg, path.position_m, base, n_hi, n_lo, stats)
+            if best is None:
+                best, best_n, last = self._search(req, cfg, path.position_m, n_hi, n_lo, stats, widen=refine)
             if self.initial is cfc_initial_path:
                 # second seed, "low and early": straight to each node at the floor, dwell at the rate there.
                 # It serves low, closing corridors and heavy data, where Algorithm 1's collection timed at the
@@ -449,7 +497,7 @@ class CfcScaPlanner:
                 direct = correct(direct_initial_path(req), req)
                 n_direct = intervals_for(direct.slots * dt, self.mission, cfg)
                 if best is None:
-                    best, best_n, last = self._search(req, cfg, direct.position_m, n_direct, n_lo, stats)
+                    best, best_n, last = self._search(req, cfg, direct.position_m, n_direct, n_lo, stats, refine)
                     n_hi = max(n_hi, n_direct)
                 elif min(n_direct, best_n - 1) > n_lo + 1:
                     n_try = min(n_direct, best_n - 1)
