@@ -171,3 +171,40 @@ def test_a_link_outage_is_waited_out_and_recovered_from() -> None:
     assert "HOLD" in outage.modes  # the autopilot's failsafe held the vehicle while the loop waited
     assert s["link_losses"] == 1 and s["recoveries"] >= 1
     assert s["setpoint_max_jump_m"] < 0.5  # no setpoint pulled the vehicle toward where the plan had gone
+
+
+def test_the_first_plan_is_made_during_the_climb_and_flown_on_arrival(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The first plan's solve overlaps the takeoff: asked for while the vehicle climbs, timed by the rest of the
+    climb for when the vehicle will be in the external mode, and flown as soon as it is there (no hover waiting
+    for a plan). A slow first plan (longer than the climb) is re-timed on arrival as before."""
+    from companion.flight import loop as flight_loop
+
+    asked: list[tuple[RequestKind, flight_loop.Phase, float, float]] = []
+    entered: dict[flight_loop.Phase, float] = {}
+    loops: list[flight_loop.FlightLoop] = []
+    send, set_phase = flight_loop.FlightLoop._send, flight_loop.FlightLoop._set_phase
+
+    def spy_send(self, kind, req, previous, now):
+        asked.append((kind, self.phase, now, req.t0_s))
+        return send(self, kind, req, previous, now)
+
+    def spy_phase(self, phase, now):
+        if not loops:
+            loops.append(self)
+        entered.setdefault(phase, now)
+        return set_phase(self, phase, now)
+
+    monkeypatch.setattr(flight_loop.FlightLoop, "_send", spy_send)
+    monkeypatch.setattr(flight_loop.FlightLoop, "_set_phase", spy_phase)
+    mission = reference()
+    s = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC).summary
+    assert_clean_completion(s)
+    kind, phase, asked_s, t0_s = asked[0]
+    fly_s = entered[flight_loop.Phase.FLY]
+    assert kind is RequestKind.FIRST and phase is flight_loop.Phase.TAKEOFF
+    climb_s = fly_s - entered[flight_loop.Phase.TAKEOFF]
+    assert fly_s - asked_s > 0.5 * climb_s  # asked for early in the climb
+    assert abs(t0_s - fly_s) < 0.2 * climb_s  # timed for the end of it
+    start_s = loops[0].stats.mission_start_s
+    assert start_s is not None and 0.0 <= start_s - fly_s <= 0.5  # flown on arrival in the external mode
+    assert sum(1 for k, *_ in asked if k is RequestKind.FIRST) == 1

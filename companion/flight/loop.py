@@ -51,6 +51,10 @@ from companion.planning.scene import PlanRequest
 log = logging.getLogger(__name__)
 
 TAKEOFF_CMD, ACCEPTED = 22, 0  # MAV_CMD_NAV_TAKEOFF, MAV_RESULT_ACCEPTED
+#: The first plan is asked for once the vehicle has climbed faster than MIN_CLIMB_M_S (m/s, upward: ENU) for
+#: CLIMB_STEADY_S (s), at a steady rate then (PX4's MPC_TKO_SPEED, ArduCopter's WPNAV_SPEED_UP), and timed by the
+#: rest of the climb at that rate. A misjudged time only re-times the plan when it is flown.
+MIN_CLIMB_M_S, CLIMB_STEADY_S = 0.5, 2.0
 
 
 class ExitReason(enum.Enum):
@@ -246,6 +250,9 @@ class FlightLoop:
         self._next_replan = math.inf
         self._pending_first = False
         self._next_first = -math.inf
+        self._early: tuple[PlanRequest, Plan] | None = None  # a first plan made during the climb, until FLY
+        self._climb_request: PlanRequest | None = None  # the first plan's request, when asked for during the climb
+        self._climb_since: float | None = None  # since when the vehicle has climbed at MIN_CLIMB_M_S or more
         self.infeasible: str | None = None  # the planner's evidence, when it showed the mission cannot be done
         self._hold_m: np.ndarray | None = None
         self._end_reason: ExitReason | None = None
@@ -415,12 +422,32 @@ class FlightLoop:
             if kind is RequestKind.FIRST:
                 self._pending_first = False
             return
+        if kind is RequestKind.FIRST and self.phase is not Phase.FLY:
+            # made while the vehicle climbs (its solve overlaps the takeoff): flown once it is in the external mode
+            self._pending_first = False
+            self._early = (req, plan)
+            self.sink("event", text=f"first plan ready during {self.phase.value}: {plan.trajectory.duration_s:.1f} s")
+            return
+        self._adopt(kind, req, plan, now, early=kind is RequestKind.FIRST and req is self._climb_request)
+
+    def _adopt(self, kind: RequestKind, req: PlanRequest, plan: Plan, now: float, early: bool = False) -> None:
+        """Switch the stream to a checked plan (re-timed, re-anchored or dropped when it cannot be joined);
+        ``early``: a first plan asked for during the climb, whose start is re-timed to now as planned."""
         late_s = now - req.t0_s
-        if late_s > self.cfg.late_tolerance_s:
+        replan_in_s = self.mission.planner.replan_period_s
+        if early and -late_s > self.cfg.late_tolerance_s:  # timed for a later start than the climb took: now
+            self.sink("event", text=f"first plan (made during the climb) brought forward by {-late_s:.2f} s")
+            plan = replace(plan, t0_s=now + 1.0 / self.cfg.setpoint_hz)
+            req = replace(req, t0_s=plan.t0_s)
+        elif late_s > self.cfg.late_tolerance_s:
             self.stats.replans_late += kind is not RequestKind.FIRST
             if kind is RequestKind.FIRST:
                 # the vehicle hovers at rest at its hold point until the first plan: a late one is re-timed
-                self.sink("event", text=f"first plan late by {late_s:.2f} s, re-timed", level="WARN")
+                if early:
+                    self.sink("event", text=f"first plan (made during the climb) re-timed by {late_s:.2f} s")
+                    replan_in_s = 0.0  # its predictions are that old: a warm replan from fresh tracks at once
+                else:
+                    self.sink("event", text=f"first plan late by {late_s:.2f} s, re-timed", level="WARN")
                 plan = replace(plan, t0_s=now + 1.0 / self.cfg.setpoint_hz)
                 req = replace(req, t0_s=plan.t0_s)
             else:
@@ -451,7 +478,7 @@ class FlightLoop:
             self._resuming = False
             if self.stats.mission_start_s is None:
                 self.stats.mission_start_s = plan.t0_s
-            self._next_replan = plan.t0_s + self.mission.planner.replan_period_s
+            self._next_replan = plan.t0_s + replan_in_s
         self.sink("plan", plan=plan, request=req)
         left = plan.trajectory.duration_s
         self.sink("event", text=f"{kind.value} plan adopted: {left:.1f} s to go, {plan.status.value}")
@@ -467,14 +494,15 @@ class FlightLoop:
         carried to t0 when tracking is poor; and whether it is the measured one."""
         state = base.trajectory.sample(t0 - base.t0_s)
         tel = self.link.telemetry
-        current = self._plan_at(now)
-        if tel.position_m is None or tel.velocity_m_s is None or current is None or now < current.t0_s:
+        stamp = tel.position_stamp_s  # the error is the plan's at the time of the position, not at now
+        current = self._plan_at(stamp)
+        if tel.position_m is None or tel.velocity_m_s is None or current is None or stamp < current.t0_s:
             return state, False
-        if now - tel.position_stamp_s > self.cfg.stall_s:
+        if now - stamp > self.cfg.stall_s:
             # no news of the vehicle (a link going down): an old position is where it was, not where it is;
             # replanning from there would pull the stream back to it
             return state, False
-        here = current.trajectory.sample(now - current.t0_s)
+        here = current.trajectory.sample(stamp - current.t0_s)
         e_p = tel.position_m - here.position_m
         e_v = tel.velocity_m_s - here.velocity_m_s
         if np.linalg.norm(e_p) <= self.cfg.tracking_error_m and np.linalg.norm(e_v) <= self.cfg.tracking_error_m_s:
@@ -511,6 +539,43 @@ class FlightLoop:
         while len(self._request_generation) > 8:  # replaced in the executor's queue, never answered
             self._request_generation.pop(next(iter(self._request_generation)))
         self.executor.submit(kind, req, previous, now)
+
+    def _maybe_first(self, now: float) -> None:
+        """Ask for the first plan: from the climb on (its solve overlaps the takeoff; it starts at rest at
+        start_m), or after a restart or a recovery once the vehicle has settled at its hold point, in FLY."""
+        if self.plan is not None or self._early is not None or self._pending_first or self.executor.busy:
+            return
+        if now < self._next_first or (self._resuming and not (self.phase is Phase.FLY and self._settled())):
+            return
+        eta_s = self._eta_fly_s(now)
+        if eta_s is None:
+            return
+        start = KinematicState.at_rest(self._hold_m if self._resuming else self.mission.uav.start_m)
+        self._pending_first = True
+        req = self._request(start, now + max(self.lead_s(RequestKind.FIRST), eta_s))
+        self._climb_request = req if self.phase is not Phase.FLY else None
+        self._send(RequestKind.FIRST, req, None, now)
+
+    def _eta_fly_s(self, now: float) -> float | None:
+        """Seconds until the vehicle is likely in the external mode at its hold point, s: the rest of the climb
+        at its measured rate, the pre-stream, a second for the mode switch; None while it has not begun to climb
+        (the first plan, asked for then, is timed for the mission's start)."""
+        switch_s = 1.0
+        since = now - (self._phase_since if self._phase_since is not None else now)
+        if self.phase is Phase.TAKEOFF:
+            t = self.link.telemetry
+            if t.position_m is None or t.velocity_m_s is None or t.velocity_m_s[2] < MIN_CLIMB_M_S:
+                self._climb_since = None
+                return None
+            if self._climb_since is None:
+                self._climb_since = now
+            if now - self._climb_since < CLIMB_STEADY_S:
+                return None
+            climb_s = max(0.0, self.mission.uav.start_m[2] - 1.0 - t.position_m[2]) / float(t.velocity_m_s[2])
+            return climb_s + self.cfg.prestream_s + switch_s
+        if self.phase is Phase.PRESTREAM:
+            return max(0.0, self.cfg.prestream_s - since) + switch_s
+        return 0.0
 
     def _maybe_replan(self, now: float) -> None:
         if self.plan is None or self.executor.busy:
@@ -560,6 +625,7 @@ class FlightLoop:
             elif self._retry(now):
                 self.link.arm()
         elif self.phase is Phase.TAKEOFF:
+            self._maybe_first(now)
             if t.position_m is not None and t.position_m[2] >= u.start_m[2] - 1.0:
                 self._hold_m = np.array([t.position_m[0], t.position_m[1], u.start_m[2]])
                 self._set_phase(Phase.PRESTREAM, now)
@@ -567,10 +633,12 @@ class FlightLoop:
                 self.link.takeoff(u.start_m[2])
         elif self.phase is Phase.PRESTREAM:
             self._stream_at(now)
+            self._maybe_first(now)
             if since >= self.cfg.prestream_s:
                 self._set_phase(Phase.OFFBOARD, now)
         elif self.phase is Phase.OFFBOARD:
             self._stream_at(now)
+            self._maybe_first(now)
             if t.in_offboard:
                 self._set_phase(Phase.FLY, now)
             elif self._retry(now):
@@ -579,16 +647,15 @@ class FlightLoop:
             if self._blind_s is not None:
                 return  # no setpoints, no plans: the autopilot's failsafe flies until telemetry is back
             if (
-                self.plan is None
-                and not self._pending_first
-                and not self.executor.busy
-                and now >= self._next_first
-                and (not self._resuming or self._settled())
+                self._early is not None
+                and self.plan is None
+                and (self._settled() or since >= self.cfg.first_plan_lead_s)
             ):
-                start = KinematicState.at_rest(self._hold_m if self._resuming else u.start_m)
-                self._pending_first = True
-                lead = self.lead_s(RequestKind.FIRST)
-                self._send(RequestKind.FIRST, self._request(start, now + lead), None, now)
+                # once the vehicle has come to rest at its hold point after the climb (or a first plan's lead on)
+                req, plan = self._early
+                self._early = None
+                self._adopt(RequestKind.FIRST, req, plan, now, early=True)
+            self._maybe_first(now)
             self._stream_at(now)
             self._maybe_replan(now)
             if not t.in_offboard and since > 1.0:
@@ -695,7 +762,7 @@ class FlightLoop:
             text=f"attached to the vehicle in the air ({t.mode_name}) at mission time {self.mission_time(now):.1f} s",
             level="WARN",
         )
-        self._pending_first, self._next_first, self._resuming = False, now, True
+        self._pending_first, self._next_first, self._resuming, self._early = False, now, True, None
         self._hold_m = self._stop_point() if t.velocity_m_s is not None else t.position_m.copy()
         self._set_phase(Phase.FLY if t.in_offboard else Phase.PRESTREAM, now)
 
@@ -734,7 +801,7 @@ class FlightLoop:
         self._generation += 1
         self.sink("event", text=f"recovering: {why}; holding, then replanning from the vehicle", level="WARN")
         self.plan, self.next_plans, self._pending_anchor, self._measured_request = None, [], None, None
-        self._pending_first, self._next_first, self._resuming = False, now, True
+        self._pending_first, self._next_first, self._resuming, self._early = False, now, True, None
         self._last_setpoint = None
         if self.link.telemetry.position_m is not None and self.link.telemetry.velocity_m_s is not None:
             self._hold_m = self._stop_point()
