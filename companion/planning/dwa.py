@@ -174,11 +174,11 @@ class DwaPlanner:
             score -= cfg.control_weight * np.sum(jerk**2, axis=1) / cfg.max_jerk_m_s3**2
             score -= cfg.progress_weight * dist[:, -1, 0] / max(d, 1.0)
             if left:
+                # every candidate shares the horizon's times: the predictions once per time, not per candidate
                 times = t + dt * np.arange(1, steps + 1)
-                tt = np.tile(times, len(cands))
                 i = left[0]
-                node = req.node_positions_m(tt)[:, i, :]
-                jam = req.jammer_positions_m(tt)
+                node = np.tile(req.node_positions_m(times)[:, i, :], (len(cands), 1))
+                jam = np.tile(req.jammer_positions_m(times), (len(cands), 1, 1))
                 r = radio.expected_rate_bps(ch, flat, node, req.node_power_w[i], jam, req.jammer_power_w)
                 r = np.where(r >= ch.min_rate_bps, r / ch.min_rate_bps, 0.0).reshape(pos.shape[:2])
                 score += cfg.rate_weight * np.mean(r, axis=1) / 10.0
@@ -191,11 +191,10 @@ class DwaPlanner:
             traj = rollout(state, seg, dt)
             if left:
                 tt = t + dt * np.arange(1, per + 1)
+                nodes, jam = req.node_positions_m(tt), req.jammer_positions_m(tt)
                 for i in left:
-                    node = req.node_positions_m(tt)[:, i, :]
-                    jam = req.jammer_positions_m(tt)
                     r = radio.expected_rate_bps(
-                        ch, traj.position_m[1:], node, req.node_power_w[i], jam, req.jammer_power_w
+                        ch, traj.position_m[1:], nodes[:, i, :], req.node_power_w[i], jam, req.jammer_power_w
                     )
                     remaining[i] = max(0.0, remaining[i] - float(np.sum(radio.counted_bits(ch, r))))
             jerks.extend(seg)
