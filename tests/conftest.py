@@ -35,3 +35,28 @@ def pytest_runtest_makereport(item, call):
         report.outcome = "failed"
         reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
         report.longrepr = f"skipped in CI, where every component is installed: {reason}"
+
+
+#: The longest tests (minutes each among the 25 slowest that CI prints), run first in this order: the short ones
+#: after them fill the workers up evenly, rather than one worker waiting out a long test that started last
+#: (longest-processing-time-first; with ``--dist load`` the first tests go to the workers in turn).
+LONGEST_FIRST = (
+    "hard-five-nodes",
+    "hard-fleeing-node",
+    "test_compose.py",
+    "test_same_seed_same_results",
+    "test_real_autopilots.py",
+    "test_fault_flights.py",
+    "test_sitl.py",
+    "test_campaign.py",
+    "test_oracle_multi_node",
+    "test_zenoh_acl.py",
+    "test_signing.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    def rank(item) -> int:
+        return next((k for k, key in enumerate(LONGEST_FIRST) if key in item.nodeid), len(LONGEST_FIRST))
+
+    items.sort(key=rank)  # stable: the rest keep their order
