@@ -39,7 +39,8 @@ def pytest_runtest_makereport(item, call):
 
 #: The longest tests (minutes each among the 25 slowest that CI prints), run first in this order: the short ones
 #: after them fill the workers up evenly, rather than one worker waiting out a long test that started last
-#: (longest-processing-time-first; with ``--dist load`` the first tests go to the workers in turn).
+#: (longest-processing-time-first). ``--dist load --maxschedchunk 1`` hands each worker one test at a time in this
+#: order (by default it would deal the first quarter out in consecutive chunks: every long test to one worker).
 LONGEST_FIRST = (
     "hard-five-nodes",
     "hard-fleeing-node",
