@@ -6,6 +6,7 @@ the evaluator, with the simulator's autopilot and physics and real CasADi solves
 
 from __future__ import annotations
 
+import itertools
 import time
 
 import pytest
@@ -208,3 +209,55 @@ def test_the_first_plan_is_made_during_the_climb_and_flown_on_arrival(monkeypatc
     start_s = loops[0].stats.mission_start_s
     assert start_s is not None and 0.0 <= start_s - fly_s <= 0.5  # flown on arrival in the external mode
     assert sum(1 for k, *_ in asked if k is RequestKind.FIRST) == 1
+
+
+class Stuck:
+    """A real planner whose replans, warm and cold, all come back failed after the first plan."""
+
+    def __init__(self, inner: Planner) -> None:
+        self.inner, self.name = inner, inner.name
+        self.first: Plan | None = None
+
+    def __getattr__(self, name: str):  # prepare, prepare_replans, wants_truth
+        return getattr(self.inner, name)
+
+    def plan(self, req: PlanRequest) -> Plan:
+        self.first = self.inner.plan(req)
+        return self.first
+
+    def _failed(self) -> Plan:
+        from dataclasses import replace
+
+        from companion.planning.plan import SolveStatus
+
+        assert self.first is not None
+        return replace(self.first, status=SolveStatus.FAILED, detail="test: no plan")
+
+    def replan(self, req: PlanRequest, previous: Plan) -> Plan:
+        return self._failed()
+
+    def plan_cold(self, req: PlanRequest) -> Plan:
+        return self._failed()
+
+
+def test_a_cold_replan_that_found_nothing_is_not_asked_for_again_at_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every warm replan fails: each asks for a cold one, but not within cold_retry_s of a cold one that failed
+    (the current plan flies on meanwhile, and the warm replans go on at their period)."""
+    from companion.flight import loop as flight_loop
+
+    asked: list[tuple[RequestKind, float]] = []
+    send = flight_loop.FlightLoop._send
+
+    def spy_send(self, kind, req, previous, now):
+        asked.append((kind, now))
+        return send(self, kind, req, previous, now)
+
+    monkeypatch.setattr(flight_loop.FlightLoop, "_send", spy_send)
+    mission = reference()
+    s = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC, wrap_planner=Stuck).summary
+    colds = [t for k, t in asked if k is RequestKind.COLD]
+    warms = [t for k, t in asked if k is RequestKind.WARM]
+    retry_s = flight_loop.LoopConfig().cold_retry_s
+    assert len(colds) >= 3 and len(warms) >= 3 * len(colds)
+    assert all(b - a >= retry_s for a, b in itertools.pairwise(colds))
+    assert s["replans_adopted"] == 1  # the first plan only, flown to the end

@@ -84,7 +84,8 @@ class LoopConfig:
     ``handover_s`` is the least lead of a warm replan; the lead of each kind of
     request is ``lead_margin`` × the 80th percentile of the last 20 latencies of
     that kind (plus a setpoint period), at least its configured minimum, at most
-    ``max_lead_s``.
+    ``max_lead_s``. A failed warm replan asks for a cold one, but not within ``cold_retry_s`` of a cold replan
+    that found nothing.
     ``tracking_error_m`` / ``tracking_error_m_s``: beyond these position /
     velocity errors between the vehicle and the plan, a replan starts from the
     vehicle's measured state instead of the plan's.
@@ -102,6 +103,7 @@ class LoopConfig:
     handover_s: float = 0.3
     first_plan_lead_s: float = 2.5
     cold_lead_s: float = 2.5
+    cold_retry_s: float = 5.0
     lead_margin: float = 1.5
     max_lead_s: float = 15.0
     prestream_s: float = 1.5
@@ -122,7 +124,15 @@ class LoopConfig:
     max_recoveries: int = 5
 
     def __post_init__(self) -> None:
-        for name in ("setpoint_hz", "handover_s", "first_plan_lead_s", "cold_lead_s", "max_lead_s", "status_hz"):
+        for name in (
+            "setpoint_hz",
+            "handover_s",
+            "first_plan_lead_s",
+            "cold_lead_s",
+            "cold_retry_s",
+            "max_lead_s",
+            "status_hz",
+        ):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"LoopConfig.{name} must be positive")
         if self.lead_margin < 1.0:
@@ -250,6 +260,7 @@ class FlightLoop:
         self._next_replan = math.inf
         self._pending_first = False
         self._next_first = -math.inf
+        self._next_cold = -math.inf  # no cold replan before (after one that failed)
         self._early: tuple[PlanRequest, Plan] | None = None  # a first plan made during the climb, until FLY
         self._climb_request: PlanRequest | None = None  # the first plan's request, when asked for during the climb
         self._climb_since: float | None = None  # since when the vehicle has climbed at MIN_CLIMB_M_S or more
@@ -413,7 +424,11 @@ class FlightLoop:
                     self.infeasible = plan.detail
                     self._end_reason = ExitReason.PLANNING_FAILED
                     self._set_phase(Phase.HOLD, now)
-            elif kind is RequestKind.WARM and plan is not None and self.plan is not None:
+            elif kind is RequestKind.COLD:
+                # the current plan flies on; a cold replan that found nothing is not asked for again at once
+                # (seconds of solves each, which hold up the warm replans: a five-node flight asked after every one)
+                self._next_cold = now + self.cfg.cold_retry_s
+            elif kind is RequestKind.WARM and plan is not None and self.plan is not None and now >= self._next_cold:
                 self._submit(RequestKind.COLD, now, None)  # the warm start failed: plan from scratch now
             return
         if bad:
@@ -439,6 +454,7 @@ class FlightLoop:
             self.sink("event", text=f"first plan (made during the climb) brought forward by {-late_s:.2f} s")
             plan = replace(plan, t0_s=now + 1.0 / self.cfg.setpoint_hz)
             req = replace(req, t0_s=plan.t0_s)
+            replan_in_s = 0.0  # its predictions are for other times: a warm replan from fresh tracks at once
         elif late_s > self.cfg.late_tolerance_s:
             self.stats.replans_late += kind is not RequestKind.FIRST
             if kind is RequestKind.FIRST:
@@ -558,8 +574,8 @@ class FlightLoop:
 
     def _eta_fly_s(self, now: float) -> float | None:
         """Seconds until the vehicle is likely in the external mode at its hold point, s: the rest of the climb
-        at its measured rate, the pre-stream, a second for the mode switch; None while it has not begun to climb
-        (the first plan, asked for then, is timed for the mission's start)."""
+        at its measured rate, the pre-stream, a second for the mode switch; None until the vehicle has climbed
+        steadily for CLIMB_STEADY_S (before, its rate says little about the rest of the climb)."""
         switch_s = 1.0
         since = now - (self._phase_since if self._phase_since is not None else now)
         if self.phase is Phase.TAKEOFF:
@@ -593,8 +609,14 @@ class FlightLoop:
         t = self.link.telemetry
         if t.position_m is None or t.velocity_m_s is None or self.ingest.remaining_bits().max() > 0.0:
             return False
-        end = np.asarray(self.mission.uav.end_m)
-        return bool(np.linalg.norm(t.position_m - end) <= 2.0 and np.linalg.norm(t.velocity_m_s) < 0.5)
+        off_m = t.position_m - np.asarray(self.mission.uav.end_m)
+        # within 2 m of end_m, slower than 0.5 m/s and not moving away: an autopilot overshooting the end point
+        # (PX4 SIH crossed the 2 m circle outward at 0.48 m/s, stopped 2.05 m off) is not there yet
+        return bool(
+            np.linalg.norm(off_m) <= 2.0
+            and np.linalg.norm(t.velocity_m_s) < 0.5
+            and float(off_m @ t.velocity_m_s) <= 0.0
+        )
 
     def _step_phase(self, now: float) -> None:
         self._want_stream = False  # until a phase below streams
