@@ -124,16 +124,17 @@ class CfcScaPlanner:
     def prepare(self, req: PlanRequest) -> float:
         """Build the subproblem a cold plan from ``req`` needs; returns the seconds spent.
 
-        From a start at rest: the kinematic limit, the search's seed, and every
+        The initial path's K (the paper's), the upper end of the search. From a
+        start at rest also the kinematic limit, the search's seed, and every
         ladder size up to a little beyond its duration, which the seed's probes,
-        the search near it and the replans along its plan use. Otherwise, or when the seed is no
-        shorter, every size up to the initial path's K (the paper's), the upper
-        end of the search. Building is pure computation but takes seconds, so the
-        companion does it before flight.
+        the search near it and the replans along its plan use; otherwise, or when
+        the seed is no shorter, every size up to the upper end. Building is pure
+        computation but takes seconds, so the companion does it before flight.
         """
         t0 = time.perf_counter()
         path = self.initial(req)
-        top = intervals_for(path.slots * self.mission.planner.slot_s, self.mission, self.coarse)
+        top = n_hi = intervals_for(path.slots * self.mission.planner.slot_s, self.mission, self.coarse)
+        self.problem(self.coarse, n_hi)  # where a search that finds nothing near the fastest path starts
         if _at_rest(req) and not self.fixed_horizon:  # the seed of the search from a start at rest (seconds of IPOPT)
             limit = kinematic_limit(self.mission, req.start.position_m)
             # the seed's probes, the search below it and the first horizon above it (see _kinematic_seed and
