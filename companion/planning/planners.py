@@ -315,8 +315,7 @@ class CfcScaPlanner:
         last: _Attempt | None = None
         for grow in (1.0, 1.3, 1.7) if widen else (1.0,):  # the upper end first, widened if the SCA cannot meet it
             n = math.ceil(n_hi * grow)
-            # fatrop alone, as the bisection's probes: IPOPT taking over a short horizon runs to its limit
-            att = self._probe(req, cfg, n, path_m, n, cfg.max_iterations, True, False)
+            att = self._probe(req, cfg, n, path_m, n, cfg.max_iterations, True)
             stats["iterations"] += att.iterations
             stats["probes"].append((n * cfg.interval_slots, cfg.interval_slots, att.feasible))
             last = att
