@@ -450,8 +450,9 @@ class FlightLoop:
         ``early``: a first plan asked for during the climb, whose start is re-timed to now as planned."""
         late_s = now - req.t0_s
         replan_in_s = self.mission.planner.replan_period_s
-        if early and -late_s > self.cfg.late_tolerance_s:  # timed for a later start than the climb took: now
-            self.sink("event", text=f"first plan (made during the climb) brought forward by {-late_s:.2f} s")
+        if early and abs(late_s) > self.cfg.late_tolerance_s:  # timed for the end of the climb: re-timed to now
+            how = f"re-timed by {late_s:.2f} s" if late_s > 0 else f"brought forward by {-late_s:.2f} s"
+            self.sink("event", text=f"first plan (made during the climb) {how}")
             plan = replace(plan, t0_s=now + 1.0 / self.cfg.setpoint_hz)
             req = replace(req, t0_s=plan.t0_s)
             replan_in_s = 0.0  # its predictions are for other times: a warm replan from fresh tracks at once
@@ -459,11 +460,7 @@ class FlightLoop:
             self.stats.replans_late += kind is not RequestKind.FIRST
             if kind is RequestKind.FIRST:
                 # the vehicle hovers at rest at its hold point until the first plan: a late one is re-timed
-                if early:
-                    self.sink("event", text=f"first plan (made during the climb) re-timed by {late_s:.2f} s")
-                    replan_in_s = 0.0  # its predictions are that old: a warm replan from fresh tracks at once
-                else:
-                    self.sink("event", text=f"first plan late by {late_s:.2f} s, re-timed", level="WARN")
+                self.sink("event", text=f"first plan late by {late_s:.2f} s, re-timed", level="WARN")
                 plan = replace(plan, t0_s=now + 1.0 / self.cfg.setpoint_hz)
                 req = replace(req, t0_s=plan.t0_s)
             else:
@@ -577,7 +574,6 @@ class FlightLoop:
         at its measured rate, the pre-stream, a second for the mode switch; None until the vehicle has climbed
         steadily for CLIMB_STEADY_S (before, its rate says little about the rest of the climb)."""
         switch_s = 1.0
-        since = now - (self._phase_since if self._phase_since is not None else now)
         if self.phase is Phase.TAKEOFF:
             t = self.link.telemetry
             if t.position_m is None or t.velocity_m_s is None or t.velocity_m_s[2] < MIN_CLIMB_M_S:
@@ -590,6 +586,7 @@ class FlightLoop:
             climb_s = max(0.0, self.mission.uav.start_m[2] - 1.0 - t.position_m[2]) / float(t.velocity_m_s[2])
             return climb_s + self.cfg.prestream_s + switch_s
         if self.phase is Phase.PRESTREAM:
+            since = now - (self._phase_since if self._phase_since is not None else now)
             return max(0.0, self.cfg.prestream_s - since) + switch_s
         return 0.0
 
