@@ -35,7 +35,11 @@ INTERVALS = 50
 NEAR_M = 60.0
 MAX_HOMOTOPIES = 8
 #: Bump when the problem below changes: cached limits of another formulation are not reused.
-FORMULATION = 1
+FORMULATION = 2
+#: IPOPT's Hessian regularisation stops at 1e6 (its default is 1e20). On this problem's indefinite
+#: iterates it otherwise climbs to 1e10-1e13, each step another factorisation: single homotopies took
+#: 20-35 s, and the limit from hard-five-nodes' start 168 s; bounded, 1-2.5 s each, same limits.
+_BOUNDED = {"max_hessian_perturbation": 1e6}
 
 
 @dataclass(frozen=True)
@@ -125,7 +129,10 @@ def _problem(mission: Mission, n: int) -> tuple[object, dict]:
         add(ca.sum1((p[:2, 1:] - c) ** 2), r2, ca.inf)
     x = ca.vertcat(total, ca.vec(p), ca.vec(v), ca.vec(a))
     nlp = {"x": x, "f": total, "g": ca.vertcat(*g), "p": ends}
-    opts = {"print_time": False, "ipopt": {"print_level": 0, "max_iter": 300, "sb": "yes", "mu_strategy": "adaptive"}}
+    opts = {
+        "print_time": False,
+        "ipopt": {"print_level": 0, "max_iter": 300, "sb": "yes", "mu_strategy": "adaptive", **_BOUNDED},
+    }
     solver = ca.nlpsol("kinematic_limit", "ipopt", nlp, opts)
     (x0, y0), (x1, y1) = u.geofence_m
     lo_p = np.tile([[x0], [y0], [u.min_alt_m]], (1, n + 1))
