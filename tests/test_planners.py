@@ -107,9 +107,11 @@ def test_oracle_time_is_non_increasing_in_power_and_reaches_the_kinematic_limit(
 
 @pytest.mark.slow
 def test_oracle_multi_node_plan_meets_every_constraint() -> None:
+    """The planner that flies (the paper's grid, ``cfc-sca``, is checked on the reference mission above: on
+    multi-node its builds and solves took 150-250 s of CI's time)."""
     path = MISSIONS / "multi-node.toml"
     mission = Mission.from_file(path)
-    plan = make_planner("cfc-sca", mission).plan(PlanRequest.initial(mission, oracle=True))
+    plan = make_planner("cfc-sca-fast", mission).plan(PlanRequest.initial(mission, oracle=True))
     assert plan.usable, plan.detail
     assert violations(mission_dict(path), plan.to_json(mission)) == []
 
