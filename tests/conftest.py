@@ -37,10 +37,26 @@ def pytest_runtest_makereport(item, call):
         report.longrepr = f"skipped in CI, where every component is installed: {reason}"
 
 
-#: The longest tests (minutes each among the 25 slowest that CI prints), run first in this order: the short ones
-#: after them fill the workers up evenly, rather than one worker waiting out a long test that started last
-#: (longest-processing-time-first). ``--dist load --maxschedchunk 1`` hands each worker one test at a time in this
-#: order (by default it would deal the first quarter out in consecutive chunks: every long test to one worker).
+#: Tests that fly on the wall clock (a simulator or an autopilot in real time): they mostly wait, a flight using
+#: about half a core. Every other test computes flat out (the evaluator's virtual-clock flights, planning, campaigns).
+REAL_TIME = (
+    "test_real_autopilots.py",
+    "test_fault_flights.py",
+    "test_sitl.py",
+    "test_compose.py",
+    "test_zenoh_acl.py",
+    "test_signing.py",
+    "test_conformance.py",
+    "test_sim_mavsdk",
+    "test_sim_pymavlink.py",
+    "test_sim_zenoh.py",
+    "test_preflight.py",
+    "test_ingest.py",
+)
+
+#: The longest tests (minutes each among the 25 slowest that CI prints), run first in this order
+#: (longest-processing-time-first): the short ones after them fill the workers up evenly, rather than one worker
+#: waiting out a long test that started last.
 LONGEST_FIRST = (
     "hard-five-nodes",
     "hard-fleeing-node",
@@ -50,14 +66,20 @@ LONGEST_FIRST = (
     "test_fault_flights.py",
     "test_sitl.py",
     "test_campaign.py",
-    "test_oracle_multi_node",
     "test_zenoh_acl.py",
     "test_signing.py",
 )
 
 
 def pytest_collection_modifyitems(config, items):
+    """Longest first; and every test that computes flat out in one xdist group, so that ``-n 3 --dist loadgroup``
+    runs them one after another on one worker while the other two fly real-time flights side by side (on two cores:
+    one computing test and two flights, about two cores' load)."""
+
     def rank(item) -> int:
         return next((k for k, key in enumerate(LONGEST_FIRST) if key in item.nodeid), len(LONGEST_FIRST))
 
     items.sort(key=rank)  # stable: the rest keep their order
+    for item in items:
+        if not any(key in item.nodeid for key in REAL_TIME):
+            item.add_marker(pytest.mark.xdist_group("compute"))
