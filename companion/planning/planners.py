@@ -392,6 +392,7 @@ class CfcScaPlanner:
             if att.feasible:
                 return self._bisect(req, cfg, att, n, max(lo, n_lo), stats)
             lo = n
+            stats["gallop_short_at"] = n  # the search below n_hi need not probe under it again
         return None, n_hi, last
 
     def _result(
@@ -488,8 +489,12 @@ class CfcScaPlanner:
             # up from where the fastest path fell short of data, or from the lower bound (a moving start)
             base = stats.get("seed_short_at", n_lo + 1)
             best, best_n, last = self._gallop(req, cfg, path.position_m, base, n_hi, n_lo, stats)
+            # the horizons the gallop found short are not bisected again (a five-node flight's cold replans
+            # bisected from the initial path's horizon down to the lower bound, under the gallop's probes)
+            # (the same initial path's; the direct seed below is another and searches down to n_lo)
+            floor_n = max(n_lo, stats.get("gallop_short_at", n_lo))
             if best is None:
-                best, best_n, last = self._search(req, cfg, path.position_m, n_hi, n_lo, stats, widen=refine)
+                best, best_n, last = self._search(req, cfg, path.position_m, n_hi, floor_n, stats, widen=refine)
             if self.initial is cfc_initial_path:
                 # second seed, "low and early": straight to each node at the floor, dwell at the rate there.
                 # It serves low, closing corridors and heavy data, where Algorithm 1's collection timed at the
