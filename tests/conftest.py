@@ -37,8 +37,9 @@ def pytest_runtest_makereport(item, call):
         report.longrepr = f"skipped in CI, where every component is installed: {reason}"
 
 
-#: Tests that fly on the wall clock (a simulator or an autopilot in real time): they mostly wait, a flight using
-#: about half a core. Every other test computes flat out (the evaluator's virtual-clock flights, planning, campaigns).
+#: Tests that fly on the wall clock (a simulator or an autopilot in real time): they mostly wait, though a flight
+#: uses about two thirds of a core (companion and simulator, measured on a reference flight). Every other test
+#: computes flat out (the evaluator's virtual-clock flights, planning, campaigns).
 REAL_TIME = (
     "test_real_autopilots.py",
     "test_fault_flights.py",
@@ -74,7 +75,7 @@ LONGEST_FIRST = (
 def pytest_collection_modifyitems(config, items):
     """Longest first; and every test that computes flat out in one xdist group, so that ``-n 3 --dist loadgroup``
     runs them one after another on one worker while the other two fly real-time flights side by side (on two cores:
-    one computing test and two flights, about two cores' load)."""
+    one computing test and two flights, a little over two cores' demand)."""
 
     def rank(item) -> int:
         return next((k for k, key in enumerate(LONGEST_FIRST) if key in item.nodeid), len(LONGEST_FIRST))

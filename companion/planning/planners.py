@@ -489,11 +489,10 @@ class CfcScaPlanner:
             # up from where the fastest path fell short of data, or from the lower bound (a moving start)
             base = stats.get("seed_short_at", n_lo + 1)
             best, best_n, last = self._gallop(req, cfg, path.position_m, base, n_hi, n_lo, stats)
-            # the horizons the gallop found short are not bisected again (a five-node flight's cold replans
-            # bisected from the initial path's horizon down to the lower bound, under the gallop's probes)
-            # (the same initial path's; the direct seed below is another and searches down to n_lo)
-            floor_n = max(n_lo, stats.get("gallop_short_at", n_lo))
             if best is None:
+                # not below the horizons the gallop found short on this initial path (a five-node flight's cold
+                # replans bisected down to the lower bound under them); the direct seed below searches to n_lo
+                floor_n = max(n_lo, stats.get("gallop_short_at", n_lo))
                 best, best_n, last = self._search(req, cfg, path.position_m, n_hi, floor_n, stats, widen=refine)
             if self.initial is cfc_initial_path:
                 # second seed, "low and early": straight to each node at the floor, dwell at the rate there.
