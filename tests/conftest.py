@@ -63,24 +63,50 @@ LONGEST_FIRST = (
     "hard-fleeing-node",
     "test_compose.py",
     "test_same_seed_same_results",
+    "test_campaign.py",
     "test_real_autopilots.py",
     "test_fault_flights.py",
     "test_sitl.py",
-    "test_campaign.py",
     "test_zenoh_acl.py",
     "test_signing.py",
 )
 
+#: How many real-time flights run at once: each in its own xdist group (one worker flies it, one flight after
+#: another), the flights dealt out to the groups in turn, longest first. Two flights take about 1.3 of the two cores.
+FLIGHT_LANES = 2
+#: The niceness a worker takes on when it first runs a test that computes flat out: the flights, at niceness 0, get
+#: the processor when they need it and the computing tests take what is left, rather than both being slowed alike
+#: (a late setpoint or replan fails a flight; a slower computation only ends later). A worker never gives its
+#: niceness back (only root may): it runs no flight after its first computing test, since the flights are dealt out
+#: to their lanes' workers first (``--dist loadgroup`` hands out the largest groups first).
+COMPUTE_NICENESS = 10
+
+
+def is_real_time(item) -> bool:
+    return any(key in item.nodeid for key in REAL_TIME)
+
 
 def pytest_collection_modifyitems(config, items):
-    """Longest first; and every test that computes flat out in one xdist group, so that ``-n 3 --dist loadgroup``
-    runs them one after another on one worker while the other two fly real-time flights side by side (on two cores:
-    one computing test and two flights, a little over two cores' demand)."""
+    """Longest first; the real-time flights in ``FLIGHT_LANES`` xdist groups, every other test on its own, so that
+    ``-n 3 --dist loadgroup`` flies two flights side by side on two workers while the third computes (and the
+    flight workers join it when their flights are done)."""
 
     def rank(item) -> int:
         return next((k for k, key in enumerate(LONGEST_FIRST) if key in item.nodeid), len(LONGEST_FIRST))
 
     items.sort(key=rank)  # stable: the rest keep their order
-    for item in items:
-        if not any(key in item.nodeid for key in REAL_TIME):
-            item.add_marker(pytest.mark.xdist_group("compute"))
+    flights = [item for item in items if is_real_time(item)]
+    for k, item in enumerate(flights):
+        item.add_marker(pytest.mark.xdist_group(f"flights-{k % FLIGHT_LANES}"))
+
+
+_niced = False
+
+
+def pytest_runtest_setup(item):
+    """Under xdist, a worker's first computing test lowers the worker's priority for good (``COMPUTE_NICENESS``)."""
+    global _niced
+    if _niced or is_real_time(item) or "PYTEST_XDIST_WORKER" not in os.environ:
+        return
+    os.nice(COMPUTE_NICENESS)
+    _niced = True
