@@ -396,6 +396,7 @@ def cmd_perception(args: argparse.Namespace) -> int:
         args.dropouts,
         args.rates,
         args.predictions,
+        args.margins,
         workers,
         args.scheduler,
         Latency(args.latency),
@@ -407,7 +408,8 @@ def cmd_perception(args: argparse.Namespace) -> int:
         pen = c["time_penalty_mean"]
         print(
             (f"{c['prediction']}  " if c["prediction"] else "")
-            + f"rate {c['rate_hz']:g} Hz  σ {c['sigma_m']:>4g} m  dropout {c['dropout']:<4g}  "
+            + f"k {c['margin_sigmas']:g}  rate {c['rate_hz']:g} Hz  "
+            f"σ {c['sigma_m']:>4g} m  dropout {c['dropout']:<4g}  "
             f"completed {c['completed']}/{c['flights']}  penalty " + (f"{pen:+.1%}" if pen is not None else "–")
         )
     print(f"wrote {out / 'results.json'}" + (f" and {args.docs}" if args.docs else ""))
@@ -637,6 +639,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=_predictions,
         default=(),
         help="trackers to fly each cell with, e.g. imm,constant_velocity (default: each mission's own)",
+    )
+    cq.add_argument(
+        "--margins",
+        type=_floats,
+        default=(),
+        help="uncertainty margins k ([planner] uncertainty_sigmas) to fly each cell with, e.g. 0,2 "
+        "(default: each mission's own)",
     )
     cq.add_argument("--planner", default="cfc-sca-fast")
     cq.add_argument("--workers", type=_positive_int, default=None, help="local worker processes (default: all cores)")

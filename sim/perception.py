@@ -3,13 +3,15 @@
 Each mission is flown again with its ``[sensing]`` changed: report position noise
 σ (m), report dropout (the fraction of reports lost) and report rate (Hz), several
 seeds each, through the evaluator's flight loop, optionally with each of several
-trackers (``[planner] prediction``: constant velocity or the IMM bank). Every
+trackers (``[planner] prediction``: constant velocity or the IMM bank) and each of
+several uncertainty margins (``[planner] uncertainty_sigmas``, k). Every
 variant is written as a mission file
-(``DIR/missions/<mission>--s<σ>-d<dropout>-r<rate>[-p<prediction>].toml``) so that a
-failure can be re-flown alone; each flight's row is kept as it ends
+(``DIR/missions/<mission>--s<σ>-d<dropout>-r<rate>[-p<prediction>][-k<k>].toml``) so
+that a failure can be re-flown alone; each flight's row is kept as it ends
 (``DIR/runs/``), so an interrupted sweep resumes. A cell's time penalty is the
 mean, over its completed flights, of the mission time against the same mission,
-rate, prediction and seed at the sweep's cleanest cell (smallest σ, no dropout).
+rate, prediction, margin and seed at the sweep's cleanest cell (smallest σ, no
+dropout).
 """
 
 from __future__ import annotations
@@ -32,9 +34,10 @@ SIGMAS_M = (2.0, 5.0, 10.0, 20.0, 50.0)
 DROPOUTS = (0.0, 0.25, 0.5, 0.75)
 
 
-def _tag(sigma_m: float, dropout: float, rate_hz: float, prediction: Prediction | None) -> str:
+def _tag(sigma_m: float, dropout: float, rate_hz: float, prediction: Prediction | None, margin: float | None) -> str:
     tag = f"s{sigma_m:g}-d{dropout:g}-r{rate_hz:g}"
-    return tag if prediction is None else f"{tag}-p{prediction.value}"
+    tag = tag if prediction is None else f"{tag}-p{prediction.value}"
+    return tag if margin is None else f"{tag}-k{margin:g}"
 
 
 def variants(
@@ -44,9 +47,10 @@ def variants(
     dropouts: tuple[float, ...],
     rates: tuple[float, ...],
     predictions: tuple[Prediction, ...] = (),
+    margins: tuple[float, ...] = (),
 ) -> list[tuple[Path, Mission, dict[str, Any]]]:
-    """Every mission × σ × dropout × rate × prediction, written to ``out/missions``; ``rates`` or
-    ``predictions`` empty: each mission's own."""
+    """Every mission × σ × dropout × rate × prediction × margin (k), written to ``out/missions``; ``rates``,
+    ``predictions`` or ``margins`` empty: each mission's own."""
     folder = out / "missions"
     folder.mkdir(parents=True, exist_ok=True)
     found = []
@@ -57,28 +61,48 @@ def variants(
             for sigma in sigmas:
                 for dropout in dropouts:
                     for prediction in predictions or (None,):
-                        variant = json.loads(json.dumps(data))
-                        variant["sensing"] = {
-                            **variant.get("sensing", {}),
-                            "position_noise_m": float(sigma),
-                            "dropout": float(dropout),
-                            "report_rate_hz": float(rate),
-                        }
-                        if prediction is not None:
-                            variant["planner"] = {**variant.get("planner", {}), "prediction": prediction.value}
-                        path = folder / f"{data['name']}--{_tag(sigma, dropout, rate, prediction)}.toml"
-                        text = dumps(variant)
-                        if not path.exists() or path.read_text(encoding="utf-8") != text:
-                            path.write_text(text, encoding="utf-8")
-                        mission = Mission.from_file(path)
-                        cell = {
-                            "sigma_m": float(sigma),
-                            "dropout": float(dropout),
-                            "rate_hz": float(rate),
-                            "prediction": mission.planner.prediction.value,
-                        }
-                        found.append((path, mission, cell))
+                        for margin in margins or (None,):
+                            found.append(_variant(data, folder, sigma, dropout, rate, prediction, margin))
     return found
+
+
+def _variant(
+    data: dict[str, Any],
+    folder: Path,
+    sigma: float,
+    dropout: float,
+    rate: float,
+    prediction: Prediction | None,
+    margin: float | None,
+) -> tuple[Path, Mission, dict[str, Any]]:
+    """One variant of the mission ``data``: written to ``folder`` (unless it is there already), loaded, its cell."""
+    variant = json.loads(json.dumps(data))
+    variant["sensing"] = {
+        **variant.get("sensing", {}),
+        "position_noise_m": float(sigma),
+        "dropout": float(dropout),
+        "report_rate_hz": float(rate),
+    }
+    planner = dict(variant.get("planner", {}))
+    if prediction is not None:
+        planner["prediction"] = prediction.value
+    if margin is not None:
+        planner["uncertainty_sigmas"] = float(margin)
+    if planner:
+        variant["planner"] = planner
+    path = folder / f"{data['name']}--{_tag(sigma, dropout, rate, prediction, margin)}.toml"
+    text = dumps(variant)
+    if not path.exists() or path.read_text(encoding="utf-8") != text:
+        path.write_text(text, encoding="utf-8")
+    mission = Mission.from_file(path)
+    cell = {
+        "sigma_m": float(sigma),
+        "dropout": float(dropout),
+        "rate_hz": float(rate),
+        "prediction": mission.planner.prediction.value,
+        "margin_sigmas": mission.planner.uncertainty_sigmas,
+    }
+    return path, mission, cell
 
 
 def run(
@@ -90,13 +114,14 @@ def run(
     dropouts: tuple[float, ...] = DROPOUTS,
     rates: tuple[float, ...] = (),
     predictions: tuple[Prediction, ...] = (),
+    margins: tuple[float, ...] = (),
     workers: int = 1,
     scheduler: str | None = None,
     latency: Latency = Latency.MEASURED,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Fly the sweep (resuming ``out/runs``); returns results.json's dict (also written, with aggregate.json)."""
-    cells = variants(sources, out, sigmas, dropouts, rates, predictions)
+    cells = variants(sources, out, sigmas, dropouts, rates, predictions, margins)
     runs_dir = out / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
     jobs = [(path, m, cell, m.seed + s) for path, m, cell in cells for s in range(seeds)]
@@ -137,6 +162,7 @@ def run(
             "dropouts": list(dropouts),
             "rates_hz": list(rates),
             "predictions": [p.value for p in predictions],
+            "margins_sigmas": list(margins),
         },
         "runs": rows,
     }
@@ -146,9 +172,9 @@ def run(
 
 
 def aggregate(results: dict[str, Any]) -> dict[str, Any]:
-    """Per (prediction, rate, σ, dropout) cell: flights, completed, success (Wilson 95 %), mean mission time,
-    mean time penalty against the cleanest cell of the same source mission, rate, prediction and seed,
-    incursions and violations; from the rows alone."""
+    """Per (prediction, margin, rate, σ, dropout) cell: flights, completed, success (Wilson 95 %), mean mission
+    time, mean time penalty against the cleanest cell of the same source mission, rate, prediction, margin and
+    seed, incursions and violations; from the rows alone."""
     rows = results["runs"]
     sigma0 = min(r["sigma_m"] for r in rows)
 
@@ -156,24 +182,25 @@ def aggregate(results: dict[str, Any]) -> dict[str, Any]:
         return r.get("prediction", "")
 
     def same(r: dict[str, Any]) -> tuple:
-        return (r["source"], r["rate_hz"], pred(r), r["seed"])
+        return (r["source"], r["rate_hz"], pred(r), margin_of(r), r["seed"])
 
     base = {
         same(r): r["mission_time_s"]
         for r in rows
         if r["sigma_m"] == sigma0 and r["dropout"] == 0.0 and r.get("completed")
     }
-    cells: dict[tuple[str, float, float, float], list[dict[str, Any]]] = {}
+    cells: dict[tuple[str, float, float, float, float], list[dict[str, Any]]] = {}
     for r in rows:
-        cells.setdefault((pred(r), r["rate_hz"], r["sigma_m"], r["dropout"]), []).append(r)
+        cells.setdefault((pred(r), margin_of(r), r["rate_hz"], r["sigma_m"], r["dropout"]), []).append(r)
     out = []
-    for (prediction, rate, sigma, dropout), rs in sorted(cells.items()):
+    for (prediction, margin, rate, sigma, dropout), rs in sorted(cells.items()):
         done = [r for r in rs if r.get("completed")]
         penalties = [r["mission_time_s"] / base[same(r)] - 1.0 for r in done if same(r) in base]
         lo, hi = wilson(len(done), len(rs))
         out.append(
             {
                 "prediction": prediction,
+                "margin_sigmas": margin,
                 "rate_hz": rate,
                 "sigma_m": sigma,
                 "dropout": dropout,
@@ -196,6 +223,16 @@ def aggregate(results: dict[str, Any]) -> dict[str, Any]:
     return {"baseline_sigma_m": sigma0, "cells": out}
 
 
+def margin_of(r: dict[str, Any]) -> float:
+    """A row's or cell's uncertainty margin k (rows of sweeps from before the margin was swept: 0, the default)."""
+    return float(r.get("margin_sigmas", 0.0))
+
+
+def _setting(c: dict[str, Any]) -> str:
+    """', imm, k 2' — the tracker and margin a cell was flown with, for headings and captions."""
+    return (f", {c['prediction']}" if c["prediction"] else "") + f", k {margin_of(c):g}"
+
+
 def write_docs(results: dict[str, Any], aggregated: dict[str, Any], md_path: Path, command: str) -> None:
     """docs/perception.md: heat maps of success and time penalty over σ × dropout (one per report rate), the
     cell table, the goal at σ = 20 m and 50 % dropout, every failure; each comparison computed from the cells."""
@@ -214,13 +251,14 @@ def write_docs(results: dict[str, Any], aggregated: dict[str, Any], md_path: Pat
         f"Generated by `{command}` (latency mode `{results.get('latency')}`; every flight through the evaluator's "
         f"flight loop). Planner `{camp['planner']}`, {camp['seeds']} seed(s) per cell, missions: "
         + ", ".join(f"`{s}`" for s in camp["sources"])
-        + ". The time penalty is against the same mission, rate and seed at "
-        f"σ = {aggregated['baseline_sigma_m']:g} m with no dropout.",
+        + ". The time penalty is against the same mission, rate, tracker, margin and seed at "
+        f"σ = {aggregated['baseline_sigma_m']:g} m with no dropout. k is the plan's uncertainty margin "
+        "(`[planner] uncertainty_sigmas`; 0: none).",
         "",
     ]
-    for prediction, rate in sorted({(c["prediction"], c["rate_hz"]) for c in cells}):
-        sub = [c for c in cells if c["rate_hz"] == rate and c["prediction"] == prediction]
-        who = f", {prediction}" if prediction else ""
+    for prediction, margin, rate in sorted({(c["prediction"], margin_of(c), c["rate_hz"]) for c in cells}):
+        sub = [c for c in cells if c["rate_hz"] == rate and c["prediction"] == prediction and margin_of(c) == margin]
+        who = _setting(sub[0])
         sigmas = sorted({c["sigma_m"] for c in sub})
         drops = sorted({c["dropout"] for c in sub})
         grid = {(c["sigma_m"], c["dropout"]): c for c in sub}
@@ -244,19 +282,20 @@ def write_docs(results: dict[str, Any], aggregated: dict[str, Any], md_path: Pat
                         ax.text(j, i, fmt.format(values[i, j]), ha="center", va="center", color="w", fontsize=8)
             fig.colorbar(im, ax=ax)
         fig.tight_layout()
-        fig_path = fig_dir / (f"heatmaps_r{rate:g}" + (f"_{prediction}" if prediction else "") + ".png")
+        fig_path = fig_dir / (f"heatmaps_r{rate:g}" + (f"_{prediction}" if prediction else "") + f"_k{margin:g}.png")
         fig.savefig(fig_path, dpi=110)
         plt.close(fig)
         lines += [f"![success and penalty at {rate:g} Hz{who}]({fig_path.relative_to(md_path.parent)})", ""]
     lines += [
-        "| prediction | rate (Hz) | σ (m) | dropout | flights | completed | success | 95 % CI | mean penalty "
+        "| prediction | k | rate (Hz) | σ (m) | dropout | flights | completed | success | 95 % CI | mean penalty "
         "| max penalty | incursions | violations |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for c in cells:
         pen = c["time_penalty_mean"]
         lines.append(
-            f"| {c['prediction'] or '–'} | {c['rate_hz']:g} | {c['sigma_m']:g} | {c['dropout']:g} | {c['flights']} "
+            f"| {c['prediction'] or '–'} | {margin_of(c):g} | {c['rate_hz']:g} | {c['sigma_m']:g} | {c['dropout']:g} "
+            f"| {c['flights']} "
             f"| {c['completed']} | "
             f"{c['success_rate']:.0%} | {c['success_ci95'][0]:.0%}–{c['success_ci95'][1]:.0%} | "
             + (f"{pen:+.1%} | {c['time_penalty_max']:+.1%}" if pen is not None else "– | –")
@@ -270,13 +309,16 @@ def write_docs(results: dict[str, Any], aggregated: dict[str, Any], md_path: Pat
         pen = c["time_penalty_mean"]
         ok_s, ok_p = c["success_rate"] >= 0.99, pen is not None and pen <= 0.10
         lines.append(
-            f"- reports at {c['rate_hz']:g} Hz{', ' + c['prediction'] if c['prediction'] else ''}: "
+            f"- reports at {c['rate_hz']:g} Hz{_setting(c)}: "
             f"{c['completed']} of {c['flights']} flights completed "
             f"({c['success_rate']:.0%}; goal ≥ 99 %: {'met' if ok_s else '**not met**'}); mean time penalty "
             + (f"{pen:+.1%}" if pen is not None else "not measurable")
             + f" (goal ≤ +10 %: {'met' if ok_p else '**not met**'})."
         )
-    lines += _prediction_comparison(results["runs"])
+    lines += _comparison(results["runs"], "prediction", "Prediction", "tracker (`[planner] prediction`)")
+    lines += _comparison(
+        results["runs"], "margin_sigmas", "Uncertainty margin", "margin (`[planner] uncertainty_sigmas`)"
+    )
     lines += ["", "## Failures", ""]
     failures = [(c, f) for c in cells for f in c["failures"]]
     lines += [f"- `{f['mission_file']}` seed {f['seed']}: {f['exit']}" for _, f in failures] or ["None."]
@@ -284,24 +326,35 @@ def write_docs(results: dict[str, Any], aggregated: dict[str, Any], md_path: Pat
     md_path.write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 
-def _prediction_comparison(rows: list[dict[str, Any]]) -> list[str]:
-    """Paired comparison of the trackers: the same source mission, rate, σ, dropout and seed flown with each."""
-    kinds = sorted({r.get("prediction", "") for r in rows} - {""})
+def _value(r: dict[str, Any], field: str) -> str:
+    """A row's setting ``field`` ("prediction" or "margin_sigmas") as the comparison names it."""
+    return r.get("prediction", "") if field == "prediction" else f"k = {margin_of(r):g}"
+
+
+def _comparison(rows: list[dict[str, Any]], field: str, title: str, what: str) -> list[str]:
+    """Paired comparison of the values of one setting (``field``: the tracker or the margin): the same source
+    mission, other setting, rate, σ, dropout and seed flown with each value; nothing when the sweep has one."""
+    other = "margin_sigmas" if field == "prediction" else "prediction"
+    kinds = sorted({_value(r, field) for r in rows} - {""})
     if len(kinds) < 2:
         return []
+    head = "k" if other == "margin_sigmas" else "prediction"
     lines = [
         "",
-        "## Prediction: " + " against ".join(f"`{k}`" for k in kinds),
+        f"## {title}: " + " against ".join(f"`{k}`" for k in kinds),
         "",
-        "Each pair is the same variant mission and seed flown with each tracker (`[planner] prediction`).",
+        f"Each pair is the same variant mission and seed flown with each {what}.",
         "",
-        "| source | rate (Hz) | σ (m) | dropout | " + " | ".join(f"{k}: completed, mean time" for k in kinds) + " |",
-        "|---|---|---|---|" + "---|" * len(kinds),
+        f"| source | {head} | rate (Hz) | σ (m) | dropout | "
+        + " | ".join(f"{k}: completed, mean time" for k in kinds)
+        + " |",
+        "|---|---|---|---|---|" + "---|" * len(kinds),
     ]
     groups: dict[tuple, dict[str, list[dict[str, Any]]]] = {}
     for r in rows:
-        key = (r["source"], r["rate_hz"], r["sigma_m"], r["dropout"])
-        groups.setdefault(key, {}).setdefault(r.get("prediction", ""), []).append(r)
+        setting = f"{margin_of(r):g}" if other == "margin_sigmas" else r.get("prediction", "") or "–"
+        key = (r["source"], setting, r["rate_hz"], r["sigma_m"], r["dropout"])
+        groups.setdefault(key, {}).setdefault(_value(r, field), []).append(r)
     paired: dict[str, list[float]] = {k: [] for k in kinds}
     wins = {k: 0 for k in kinds}
     for key, by in sorted(groups.items()):
@@ -312,9 +365,9 @@ def _prediction_comparison(rows: list[dict[str, Any]]) -> list[str]:
             done = [r for r in by[k] if r.get("completed")]
             mean = f"{np.mean([r['mission_time_s'] for r in done]):.1f} s" if done else "–"
             cols.append(f"{len(done)}/{len(by[k])}, {mean}")
-        lines.append(f"| {key[0]} | {key[1]:g} | {key[2]:g} | {key[3]:g} | " + " | ".join(cols) + " |")
+        lines.append(f"| {key[0]} | {key[1]} | {key[2]:g} | {key[3]:g} | {key[4]:g} | " + " | ".join(cols) + " |")
         seeds = {r["seed"] for k in kinds for r in by[k]}
-        for seed in seeds:
+        for seed in sorted(seeds):
             flown = {k: next((r for r in by[k] if r["seed"] == seed), None) for k in kinds}
             if all(f is not None and f.get("completed") for f in flown.values()):
                 for k in kinds:
@@ -327,12 +380,12 @@ def _prediction_comparison(rows: list[dict[str, Any]]) -> list[str]:
         a, b = kinds[0], kinds[1]
         diff = float(np.mean(np.array(paired[b]) / np.array(paired[a]) - 1.0))
         lines.append(
-            f"Over the {n} pairs that both completed, `{b}` flew {abs(diff):.1%} "
+            f"Over the {n} pairs that {'both' if len(kinds) == 2 else 'all'} completed, `{b}` flew {abs(diff):.1%} "
             f"{'longer' if diff > 0 else 'shorter'} on average than `{a}`; "
             + ", ".join(f"`{k}` was the faster in {wins[k]}" for k in kinds)
             + "."
         )
-    done = {k: sum(1 for r in rows if r.get("prediction") == k and r.get("completed")) for k in kinds}
-    total = {k: sum(1 for r in rows if r.get("prediction") == k) for k in kinds}
+    done = {k: sum(1 for r in rows if _value(r, field) == k and r.get("completed")) for k in kinds}
+    total = {k: sum(1 for r in rows if _value(r, field) == k) for k in kinds}
     lines.append("Completed: " + ", ".join(f"`{k}` {done[k]} of {total[k]}" for k in kinds) + ".")
     return lines

@@ -115,15 +115,17 @@ def test_a_small_perception_sweep_and_its_cells(tmp_path: Path) -> None:
         sigmas=(2.0, 20.0),
         dropouts=(0.0, 0.5),
         predictions=(Prediction.IMM,),
+        margins=(2.0,),
         workers=2,
         progress=False,
     )
     rows = results["runs"]
     assert len(rows) == 4
-    for row in rows:  # each variant is a mission file with the sensing and tracker it was flown with
+    for row in rows:  # each variant is a mission file with the sensing, tracker and margin it was flown with
         variant = Mission.from_file(out / row["mission_file"])
         assert (variant.sensing.position_noise_m, variant.sensing.dropout) == (row["sigma_m"], row["dropout"])
         assert variant.planner.prediction is Prediction.IMM and row["prediction"] == "imm"
+        assert variant.planner.uncertainty_sigmas == 2.0 and row["margin_sigmas"] == 2.0
     cells = {(c["sigma_m"], c["dropout"]): c for c in json.loads((out / "aggregate.json").read_text())["cells"]}
     assert set(cells) == {(2.0, 0.0), (2.0, 0.5), (20.0, 0.0), (20.0, 0.5)}
     base = next(r for r in rows if r["sigma_m"] == 2.0 and r["dropout"] == 0.0)
@@ -136,11 +138,11 @@ def test_a_small_perception_sweep_and_its_cells(tmp_path: Path) -> None:
     docs = tmp_path / "perception.md"
     perception.write_docs(results, perception.aggregate(results), docs, "corridor campaign perception …")
     assert "## The goal: σ = 20 m, 50 % dropout" in docs.read_text()
-    assert (tmp_path / "figures" / "perception" / "heatmaps_r2_imm.png").stat().st_size > 5000
+    assert (tmp_path / "figures" / "perception" / "heatmaps_r2_imm_k2.png").stat().st_size > 5000
 
 
 def test_the_tracker_comparison_is_computed_from_paired_rows() -> None:
-    from sim.perception import _prediction_comparison
+    from sim.perception import _comparison
 
     def row(pred: str, seed: int, t: float | None, sigma: float = 20.0) -> dict:
         return {
@@ -161,10 +163,18 @@ def test_the_tracker_comparison_is_computed_from_paired_rows() -> None:
         row("constant_velocity", 2, 54.0),
     ]
     rows += [row("imm", 3, 40.0), row("constant_velocity", 3, None), row("imm", 9, 40.0, sigma=5.0)]  # unpaired
-    text = "\n".join(_prediction_comparison(rows))
+    text = "\n".join(_comparison(rows, "prediction", "Prediction", "tracker"))
     # pairs (55, 50) and (54, 60): imm / cv − 1 = (50/55 + 60/54) / 2 − 1 = +1.01 %
     assert "Over the 2 pairs that both completed, `imm` flew 1.0% longer on average than `constant_velocity`" in text
     assert "`constant_velocity` was the faster in 1, `imm` was the faster in 1" in text
     assert "Completed: `constant_velocity` 2 of 3, `imm` 4 of 4." in text
-    assert "| m | 2 | 20 | 0.5 | 2/3, 54.5 s | 3/3, 50.0 s |" in text
-    assert "| m | 2 | 5 |" not in text  # a cell flown with one tracker only is no comparison
+    assert "| m | 0 | 2 | 20 | 0.5 | 2/3, 54.5 s | 3/3, 50.0 s |" in text  # rows without a margin: k 0
+    assert "| m | 0 | 2 | 5 |" not in text  # a cell flown with one tracker only is no comparison
+    assert _comparison(rows, "margin_sigmas", "Margin", "margin") == []  # one margin: nothing to compare
+
+    # the margins compared, each pair at the same tracker: k 2 against k 0 on seeds 1 and 2 of the imm rows
+    margined = [{**r, "margin_sigmas": 2.0, "mission_time_s": r["mission_time_s"] * 1.1} for r in rows[:4:2]]
+    text = "\n".join(_comparison(rows + margined, "margin_sigmas", "Margin", "margin"))
+    assert "Over the 2 pairs that both completed, `k = 2` flew 10.0% longer on average than `k = 0`" in text
+    assert "| m | imm | 2 | 20 | 0.5 | 3/3, 50.0 s | 2/2, 60.5 s |" in text
+    assert "| m | constant_velocity |" not in text  # flown at one margin only
