@@ -46,6 +46,9 @@ from companion.planning.scene import PlanRequest
 log = logging.getLogger(__name__)
 
 
+#: A warm replan that verifies neither at the previous arrival nor one interval later tries this much later
+#: (× the remaining intervals) before the flight loop falls back on a cold replan.
+WARM_STRETCH = 0.1
 #: Every this many warm replans, one first tries to arrive one interval earlier.
 SHORTEN_EVERY = 5
 #: How far ahead a failed plan looks for evidence that the mission cannot be done (the companion's time limit).
@@ -577,12 +580,17 @@ class CfcScaPlanner:
         keep = max(1, intervals_for(max(remaining_s, 0.0), self.mission, cfg))
         self._warm_count += 1
         # keep the arrival; every SHORTEN_EVERY-th replan first tries one interval less (the arrival may
-        # move earlier); one more interval, with a full SCA, if keeping it does not verify
-        sizes = ([keep - 1] if keep > 1 and self._warm_count % SHORTEN_EVERY == 0 else []) + [keep, keep + 1]
+        # move earlier); one more interval with two SCA steps if keeping it does not verify, then WARM_STRETCH
+        # later with three (hard-five-nodes: 17 warm replans fell back on a cold one, each tens of seconds of
+        # solving, 3 with the stretch)
+        longer = keep + max(2, math.ceil(WARM_STRETCH * keep))
+        sizes = ([keep - 1] if keep > 1 and self._warm_count % SHORTEN_EVERY == 0 else []) + [keep, keep + 1, longer]
         stats: dict = {"iterations": 0, "probes": []}
         att: _Attempt | None = None
         for active in sizes:
-            iterations = self.warm_iterations if active <= keep else 2 * self.warm_iterations
+            iterations = (
+                self.warm_iterations if active <= keep else (2 if active == keep + 1 else 3) * self.warm_iterations
+            )
             att = self._warm(req, previous, elapsed, active, iterations, robust=active >= keep)
             stats["iterations"] += att.iterations
             stats["probes"].append((active * cfg.interval_slots, cfg.interval_slots, att.feasible))
