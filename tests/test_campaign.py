@@ -115,17 +115,16 @@ def test_a_small_perception_sweep_and_its_cells(tmp_path: Path) -> None:
         sigmas=(2.0, 20.0),
         dropouts=(0.0, 0.5),
         predictions=(Prediction.IMM,),
-        margins=(2.0,),
         workers=2,
         progress=False,
     )
     rows = results["runs"]
     assert len(rows) == 4
-    for row in rows:  # each variant is a mission file with the sensing, tracker and margin it was flown with
+    for row in rows:  # each variant is a mission file with the sensing and tracker it was flown with
         variant = Mission.from_file(out / row["mission_file"])
         assert (variant.sensing.position_noise_m, variant.sensing.dropout) == (row["sigma_m"], row["dropout"])
         assert variant.planner.prediction is Prediction.IMM and row["prediction"] == "imm"
-        assert variant.planner.uncertainty_sigmas == 2.0 and row["margin_sigmas"] == 2.0
+        assert row["margin_sigmas"] == variant.planner.uncertainty_sigmas == 0.0  # the mission's own
     cells = {(c["sigma_m"], c["dropout"]): c for c in json.loads((out / "aggregate.json").read_text())["cells"]}
     assert set(cells) == {(2.0, 0.0), (2.0, 0.5), (20.0, 0.0), (20.0, 0.5)}
     base = next(r for r in rows if r["sigma_m"] == 2.0 and r["dropout"] == 0.0)
@@ -138,7 +137,23 @@ def test_a_small_perception_sweep_and_its_cells(tmp_path: Path) -> None:
     docs = tmp_path / "perception.md"
     perception.write_docs(results, perception.aggregate(results), docs, "corridor campaign perception …")
     assert "## The goal: σ = 20 m, 50 % dropout" in docs.read_text()
-    assert (tmp_path / "figures" / "perception" / "heatmaps_r2_imm_k2.png").stat().st_size > 5000
+    assert (tmp_path / "figures" / "perception" / "heatmaps_r2_imm_k0.png").stat().st_size > 5000
+
+
+def test_every_variant_is_a_mission_file_with_its_sensing_tracker_and_margin(tmp_path: Path) -> None:
+    from sim import perception
+
+    found = perception.variants(
+        [MISSIONS / "reference.toml"], tmp_path, (2.0, 20.0), (0.5,), (1.0,), (Prediction.IMM,), (0.0, 2.0)
+    )
+    assert len(found) == 4  # 2 σ × 1 dropout × 1 rate × 1 tracker × 2 margins
+    for path, mission, cell in found:
+        again = Mission.from_file(path)
+        assert again.sensing.position_noise_m == cell["sigma_m"] and again.sensing.dropout == 0.5
+        assert again.sensing.report_rate_hz == 1.0 and again.planner.prediction is Prediction.IMM
+        assert again.planner.uncertainty_sigmas == mission.planner.uncertainty_sigmas == cell["margin_sigmas"]
+        assert path.stem.endswith(f"-k{cell['margin_sigmas']:g}")
+    assert sorted(c["margin_sigmas"] for _, _, c in found) == [0.0, 0.0, 2.0, 2.0]
 
 
 def test_the_tracker_comparison_is_computed_from_paired_rows() -> None:
