@@ -241,7 +241,7 @@ def write_docs(results: dict[str, Any], aggregated: dict[str, Any], md_path: Pat
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig_dir = md_path.parent / "figures" / "perception"
+    fig_dir = md_path.parent / "figures" / md_path.stem  # one folder per report: two sweeps' figures never collide
     fig_dir.mkdir(parents=True, exist_ok=True)
     cells = aggregated["cells"]
     camp = results["campaign"]
