@@ -584,14 +584,11 @@ class CfcScaPlanner:
         # later with three (hard-five-nodes: 17 warm replans fell back on a cold one, each tens of seconds of
         # solving, 3 with the stretch)
         longer = keep + max(2, math.ceil(WARM_STRETCH * keep))
-        sizes = ([keep - 1] if keep > 1 and self._warm_count % SHORTEN_EVERY == 0 else []) + [keep, keep + 1, longer]
+        earlier = [(keep - 1, 1)] if keep > 1 and self._warm_count % SHORTEN_EVERY == 0 else []
         stats: dict = {"iterations": 0, "probes": []}
         att: _Attempt | None = None
-        for active in sizes:
-            iterations = (
-                self.warm_iterations if active <= keep else (2 if active == keep + 1 else 3) * self.warm_iterations
-            )
-            att = self._warm(req, previous, elapsed, active, iterations, robust=active >= keep)
+        for active, steps in [*earlier, (keep, 1), (keep + 1, 2), (longer, 3)]:  # (intervals, × warm_iterations)
+            att = self._warm(req, previous, elapsed, active, steps * self.warm_iterations, robust=active >= keep)
             stats["iterations"] += att.iterations
             stats["probes"].append((active * cfg.interval_slots, cfg.interval_slots, att.feasible))
             if att.feasible:
