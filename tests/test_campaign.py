@@ -25,6 +25,29 @@ def test_wilson_known_answers() -> None:
     assert lo == pytest.approx(0.4038, abs=1e-4) and hi == pytest.approx(0.5962, abs=1e-4)
 
 
+def test_a_mission_that_never_started_has_no_limit_violation_from_its_take_off() -> None:
+    """A mission timed out before its first plan: the take-off from the ground (below the altitude band) is the
+    autopilot's, not the mission's; the metrics and the limit check take the mission's window only."""
+    from companion.flight.metrics import summarize
+
+    mission = Mission.from_file(MISSIONS / "reference.toml")
+    z_m = mission.uav.start_m[2]
+    truth = [
+        {
+            "wall_s": float(k),
+            "t_s": float(k),
+            "position_m": [0.0, 0.0, z_m * k / 10],
+            "velocity_m_s": [0.0, 0.0, z_m / 10],
+            "bits": [0.0] * len(mission.nodes),
+        }
+        for k in range(11)
+    ]
+    never = summarize(mission, truth, {"exit": "timeout", "mission_start_wall_s": None})
+    assert "altitude_range_m" not in never and campaign.violations(mission, never) == []
+    started = summarize(mission, truth, {"exit": "timeout", "mission_start_wall_s": 0.0})
+    assert started["altitude_range_m"][0] == 0.0 and campaign.violations(mission, started)
+
+
 def test_the_generator_is_deterministic_and_every_mission_validates(tmp_path: Path) -> None:
     kinds: set[MotionKind] = set()
     counts = {"nodes": set(), "jammers": set(), "obstacles": set()}
