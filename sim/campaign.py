@@ -207,7 +207,7 @@ def aggregate(results: dict[str, Any]) -> dict[str, Any]:
                 {
                     "mission_file": r["mission_file"],
                     "exit": r.get("exit"),
-                    "reason": r.get("infeasible") or r.get("exit"),
+                    "reason": r.get("infeasible") or _failure(r),
                     "bits_short": {
                         k: round(r["bits_required"][k] - v, 1)
                         for k, v in (r.get("bits_collected") or {}).items()
@@ -229,6 +229,13 @@ def aggregate(results: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _failure(row: dict[str, Any]) -> str | None:
+    """Why a flight ended short, from its row: its exit, and whether it had a plan at all."""
+    if row.get("exit") == "timeout" and row.get("first_plan_s") is None:
+        return "timeout before the first plan"
+    return row.get("exit")
+
+
 def _verdict(ok: bool) -> str:
     return "met" if ok else "**not met**"
 
@@ -241,7 +248,7 @@ def write_docs(results: dict[str, Any], aggregated: dict[str, Any], md_path: Pat
     import matplotlib.pyplot as plt
 
     md_path.parent.mkdir(parents=True, exist_ok=True)
-    fig_dir = md_path.parent / "figures" / "montecarlo"
+    fig_dir = md_path.parent / "figures" / md_path.stem  # one folder per report: two reports never collide
     fig_dir.mkdir(parents=True, exist_ok=True)
     camp = results["campaign"]
     lines = [
@@ -318,6 +325,9 @@ def write_docs(results: dict[str, Any], aggregated: dict[str, Any], md_path: Pat
             lines.append(f"- {planner}: `{f['mission_file']}`: {f['reason']} (data short: {short})")
     if not any_failure:
         lines.append("None.")
+    lines += ["", "## Limit violations", ""]
+    flagged = [(planner, v) for planner, a in aggregated["planners"].items() for v in a["violation_list"]]
+    lines += [f"- {planner}: `{v['mission_file']}`: {', '.join(v['what'])}" for planner, v in flagged] or ["None."]
     lines += ["", "## Infeasible by the screen", ""]
     seen = set()
     for a in aggregated["planners"].values():

@@ -123,7 +123,8 @@ def test_a_small_campaign_and_its_aggregate(tmp_path: Path) -> None:
     campaign.write_docs(again, campaign.aggregate(again), docs, "corridor campaign random --missions 3 --seed 2")
     text = docs.read_text()
     assert f"{agg['completed_feasible']} of {agg['feasible']} feasible missions completed" in text
-    assert (docs.parent / "figures" / "montecarlo" / "time_ratios.png").stat().st_size > 5000
+    assert (docs.parent / "figures" / "mc" / "time_ratios.png").stat().st_size > 5000
+    assert "## Limit violations" in text and text.count("`missions/") >= len(agg["failures"])
 
 
 @pytest.mark.slow
