@@ -160,9 +160,12 @@ def test_the_search_gallops_up_to_the_horizon_the_bisection_down_finds(
     reference: Mission, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Two ways to the minimum-time horizon agree: galloping up from where the fastest path falls short of the
-    data, and bisecting down from the initial path's horizon; the first probes no horizon past twice the
-    fastest path's, the second probes the initial path's."""
+    data, and bisecting down from the seeds' horizons; the first probes no horizon past twice the fastest
+    path's, the second none past the shorter seed's (Algorithm 1's initial path or the direct one)."""
     from companion.planning import planners
+    from companion.planning.corridor import direct_initial_path
+    from companion.planning.obstacles import correct
+    from companion.planning.sca import intervals_for
 
     req = PlanRequest.initial(reference, oracle=True)
     up = make_planner("cfc-sca-fast", reference).plan(req)
@@ -174,4 +177,9 @@ def test_the_search_gallops_up_to_the_horizon_the_bisection_down_finds(
     limit_s = up.kinematic_limit_s
     assert limit_s is not None and not any(p[2] for p in up.probes[:1])  # the fastest path alone is short of data
     assert max(p[0] for p in up.probes) * slot_s <= 2.0 * limit_s + 1.0
-    assert max(p[0] for p in down.probes) * slot_s > 2.0 * limit_s
+    coarse = planners.FAST_GRID
+    seeds = [
+        intervals_for(k * slot_s, reference, coarse)
+        for k in (down.paper_slots, correct(direct_initial_path(req), req).slots)
+    ]
+    assert max(p[0] for p in down.probes) == min(seeds) * coarse.interval_slots

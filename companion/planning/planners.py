@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Protocol, runtime_checkable
@@ -127,8 +128,8 @@ class CfcScaPlanner:
     def prepare(self, req: PlanRequest) -> float:
         """Build the subproblem a cold plan from ``req`` needs; returns the seconds spent.
 
-        The initial path's K (the paper's), the upper end of the search. From a
-        start at rest also the kinematic limit, the search's seed, and every
+        The initial path's K (the paper's) or, when shorter, the direct seed's: the
+        upper end of the search. From a start at rest also the kinematic limit, the search's seed, and every
         ladder size up to a little beyond its duration, which the seed's probes,
         the search near it and the replans along its plan use; otherwise, or when
         the seed is no shorter, every size up to the upper end. Building is pure
@@ -137,7 +138,9 @@ class CfcScaPlanner:
         t0 = time.perf_counter()
         path = self.initial(req)
         top = n_hi = intervals_for(path.slots * self.mission.planner.slot_s, self.mission, self.coarse)
-        self.problem(self.coarse, n_hi)  # where a search that finds nothing near the fastest path starts
+        direct = None if self.fixed_horizon else self._direct_seed(req, self.coarse)
+        # where a search that finds nothing near the fastest path starts: the shorter seed (see _seeded_search)
+        self.problem(self.coarse, min(n_hi, direct[0]) if direct is not None else n_hi)
         if _at_rest(req) and not self.fixed_horizon:  # the seed of the search from a start at rest (seconds of IPOPT)
             limit = kinematic_limit(self.mission, req.start.position_m)
             # the seed's probes, the search below it and the first horizon above it (see _kinematic_seed and
@@ -349,6 +352,68 @@ class CfcScaPlanner:
                 lo = mid
         return best, hi, best
 
+    def _direct_seed(self, req: PlanRequest, cfg: ScaConfig) -> tuple[int, np.ndarray] | None:
+        """The "low and early" seed of Algorithm 1's planners: its intervals and positions (K+1, 3) ENU m."""
+        if self.initial is not cfc_initial_path:
+            return None
+        direct = correct(direct_initial_path(req), req)
+        return intervals_for(direct.slots * self.mission.planner.slot_s, self.mission, cfg), direct.position_m
+
+    def _seeded_search(
+        self,
+        req: PlanRequest,
+        cfg: ScaConfig,
+        path_m: np.ndarray,
+        n_path: int,
+        n_lo: int,
+        refine: bool,
+        stats: dict,
+        galloped: tuple[_Attempt | None, int, _Attempt | None],
+    ) -> tuple[_Attempt | None, int, _Attempt]:
+        """The search from the initial paths after the gallop (``galloped``: its best, horizon and last attempt).
+
+        Seeds: the planner's initial path (``path_m``, ``n_path`` intervals; the horizons the gallop found short
+        on it are not probed again) and, for Algorithm 1's, the "low and early" direct path (straight to each
+        node at the floor, dwelling at the rate there), which serves low, closing corridors and heavy data where
+        Algorithm 1's collection timed at the threshold rate is slow. When the gallop found a plan, the direct
+        path is probed below it. When it found none, the shorter seed is searched first (its probes are the
+        smaller subproblems, and its plan bounds the other's search), then the other probed below the best
+        horizon so far, or searched whole when the first found nothing. Whenever a seed shortens the best
+        horizon (its probe verified, then bisected down), the other gets another try below it, until neither
+        does: the two land in different local optima (hard-five-nodes: 162 intervals from one, 153 from the
+        other below it). On a five-node random mission
+        Algorithm 1's path was 651 intervals and the direct one 224: searching the longer first spent half of a
+        321 s cold plan on subproblems larger than the plan it found (146 intervals).
+        """
+        best, best_n, last = galloped
+        seeds = [(n_path, path_m, max(n_lo, stats.get("gallop_short_at", n_lo)))]
+        direct = self._direct_seed(req, cfg)
+        if direct is not None:
+            seeds.append((*direct, n_lo))
+        order = sorted(range(len(seeds)), key=lambda i: seeds[i][0])  # stable: the initial path first on a tie
+        # the seeds still to try below the best horizon: all but the one that found it (the gallop: the path's)
+        pending = deque(i for i in order if best is None or i != 0)
+        while pending:
+            i = pending.popleft()
+            n_seed, seed_m, floor_n = seeds[i]
+            if best is None:
+                best, best_n, last = self._search(req, cfg, seed_m, n_seed, floor_n, stats, widen=refine)
+                found = best is not None
+            elif min(n_seed, best_n - 1) > floor_n + 1:
+                n_try = min(n_seed, best_n - 1)
+                att = self._probe(req, cfg, n_try, seed_m, n_try, cfg.max_iterations, True)
+                stats["iterations"] += att.iterations
+                stats["probes"].append((n_try * cfg.interval_slots, cfg.interval_slots, att.feasible))
+                found = att.feasible
+                if found:
+                    best, best_n, last = self._bisect(req, cfg, att, n_try, floor_n, stats)
+            else:
+                found = False
+            if found:  # a shorter horizon from this seed: the others get another try below it
+                pending = deque(j for j in order if j != i)
+        assert last is not None
+        return best, best_n, last
+
     def _kinematic_seed(self, req: PlanRequest, cfg: ScaConfig, n_hi: int, stats: dict) -> tuple[int, _Attempt] | None:
         """Probe the obstacle-aware fastest path (from a start at rest) at its own duration.
 
@@ -491,28 +556,8 @@ class CfcScaPlanner:
         else:
             # up from where the fastest path fell short of data, or from the lower bound (a moving start)
             base = stats.get("seed_short_at", n_lo + 1)
-            best, best_n, last = self._gallop(req, cfg, path.position_m, base, n_hi, n_lo, stats)
-            if best is None:
-                # not below the horizons the gallop found short on this initial path (a five-node flight's cold
-                # replans bisected down to the lower bound under them); the direct seed below searches to n_lo
-                floor_n = max(n_lo, stats.get("gallop_short_at", n_lo))
-                best, best_n, last = self._search(req, cfg, path.position_m, n_hi, floor_n, stats, widen=refine)
-            if self.initial is cfc_initial_path:
-                # second seed, "low and early": straight to each node at the floor, dwell at the rate there.
-                # It serves low, closing corridors and heavy data, where Algorithm 1's collection timed at the
-                # threshold rate is too slow; searched only below the best plan so far.
-                direct = correct(direct_initial_path(req), req)
-                n_direct = intervals_for(direct.slots * dt, self.mission, cfg)
-                if best is None:
-                    best, best_n, last = self._search(req, cfg, direct.position_m, n_direct, n_lo, stats, refine)
-                    n_hi = max(n_hi, n_direct)
-                elif min(n_direct, best_n - 1) > n_lo + 1:
-                    n_try = min(n_direct, best_n - 1)
-                    att = self._probe(req, cfg, n_try, direct.position_m, n_try, cfg.max_iterations, True)
-                    stats["iterations"] += att.iterations
-                    stats["probes"].append((n_try * cfg.interval_slots, cfg.interval_slots, att.feasible))
-                    if att.feasible:
-                        best, best_n, last = self._bisect(req, cfg, att, n_try, n_lo, stats)
+            galloped = self._gallop(req, cfg, path.position_m, base, n_hi, n_lo, stats)
+            best, best_n, last = self._seeded_search(req, cfg, path.position_m, n_hi, n_lo, refine, stats, galloped)
         if best is None:
             # evidence, when the mission cannot be done
             why = infeasible_reasons(req, FEASIBILITY_HORIZON_S) if explain else []
