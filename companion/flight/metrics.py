@@ -53,16 +53,14 @@ def summarize(mission: Mission, truth: list[dict], companion: dict) -> dict[str,
     vehicle) hold ``wall_s`` on the loop's clock, ``t_s``, ``position_m``,
     ``velocity_m_s`` and ``bits`` (the radio's delivered bits per node); metrics
     are taken between the loop's mission start and completion (none when the
-    mission never started), obstacle clearance over the whole flight. ``companion`` is :meth:`FlightLoop.summary`
-    (plus ``planner``).
+    mission never started), obstacle clearance over the whole flight.
+    ``companion`` is :meth:`FlightLoop.summary` (plus ``planner``).
     """
     start = companion.get("mission_start_wall_s")
     end = companion.get("completed_wall_s")
     wall = np.array([r["wall_s"] for r in truth]) if truth else np.zeros(0)
     # no mission start (no first plan before the time limit): no mission to measure, only the take-off
-    window = np.ones(len(truth), dtype=bool) if start is not None else np.zeros(len(truth), dtype=bool)
-    if start is not None:
-        window &= wall >= start
+    window = wall >= start if start is not None else np.zeros(len(truth), dtype=bool)
     if end is not None:
         window &= wall <= end
     rows = [r for r, w in zip(truth, window, strict=True) if w]
