@@ -129,8 +129,8 @@ class CfcScaPlanner:
         """Build the subproblem a cold plan from ``req`` needs; returns the seconds spent.
 
         The initial path's K (the paper's) or, when shorter, the direct seed's: the
-        upper end of the search. From a start at rest also the kinematic limit, the search's seed, and every
-        ladder size up to a little beyond its duration, which the seed's probes,
+        upper end of the search. From a start at rest also the kinematic limit, the
+        search's seed, and every ladder size up to a little beyond its duration, which the seed's probes,
         the search near it and the replans along its plan use; otherwise, or when
         the seed is no shorter, every size up to the upper end. Building is pure
         computation but takes seconds, so the companion does it before flight.
@@ -321,9 +321,7 @@ class CfcScaPlanner:
         last: _Attempt | None = None
         for grow in (1.0, 1.3, 1.7) if widen else (1.0,):  # the upper end first, widened if the SCA cannot meet it
             n = math.ceil(n_hi * grow)
-            att = self._probe(req, cfg, n, path_m, n, cfg.max_iterations, True)
-            stats["iterations"] += att.iterations
-            stats["probes"].append((n * cfg.interval_slots, cfg.interval_slots, att.feasible))
+            att = _counted(stats, cfg, n, self._probe(req, cfg, n, path_m, n, cfg.max_iterations, True))
             last = att
             if att.feasible:
                 best, best_n = att, n
@@ -342,9 +340,12 @@ class CfcScaPlanner:
         subproblem of the upper end's size would carry up to twice the intervals the probe uses)."""
         while hi - lo > 1:
             mid = (lo + hi) // 2
-            att = self._probe(req, cfg, mid, best.trajectory.position_m, mid, cfg.max_iterations, True, False)
-            stats["iterations"] += att.iterations
-            stats["probes"].append((mid * cfg.interval_slots, cfg.interval_slots, att.feasible))
+            att = _counted(
+                stats,
+                cfg,
+                mid,
+                self._probe(req, cfg, mid, best.trajectory.position_m, mid, cfg.max_iterations, True, False),
+            )
             log.debug("probe %d: %s after %d iterations %s", mid, att.feasible, att.iterations, att.reason)
             if att.feasible:
                 hi, best = mid, att
@@ -381,9 +382,9 @@ class CfcScaPlanner:
         horizon so far, or searched whole when the first found nothing. Whenever a seed shortens the best
         horizon (its probe verified, then bisected down), the other gets another try below it, until neither
         does: the two land in different local optima (hard-five-nodes: 162 intervals from one, 153 from the
-        other below it). On a five-node random mission
-        Algorithm 1's path was 651 intervals and the direct one 224: searching the longer first spent half of a
-        321 s cold plan on subproblems larger than the plan it found (146 intervals).
+        other below it). On a five-node random mission Algorithm 1's path was 651 intervals and the direct one
+        224: searching the longer first spent half of a 321 s cold plan on subproblems larger than the plan it
+        found (146 intervals).
         """
         best, best_n, last = galloped
         seeds = [(n_path, path_m, max(n_lo, stats.get("gallop_short_at", n_lo)))]
@@ -401,9 +402,7 @@ class CfcScaPlanner:
                 found = best is not None
             elif min(n_seed, best_n - 1) > floor_n + 1:
                 n_try = min(n_seed, best_n - 1)
-                att = self._probe(req, cfg, n_try, seed_m, n_try, cfg.max_iterations, True)
-                stats["iterations"] += att.iterations
-                stats["probes"].append((n_try * cfg.interval_slots, cfg.interval_slots, att.feasible))
+                att = _counted(stats, cfg, n_try, self._probe(req, cfg, n_try, seed_m, n_try, cfg.max_iterations, True))
                 found = att.feasible
                 if found:
                     best, best_n, last = self._bisect(req, cfg, att, n_try, floor_n, stats)
@@ -431,9 +430,7 @@ class CfcScaPlanner:
             return None
         path = limit.position_at(np.arange(round(limit.time_s / dt) + 1) * dt)
         for n in (n_kin, n_kin + 1):  # fatrop alone: the tightest horizons, most often short (IPOPT's build costs)
-            att = self._probe(req, cfg, n, path, n, cfg.max_iterations, True, False)
-            stats["iterations"] += att.iterations
-            stats["probes"].append((n * cfg.interval_slots, cfg.interval_slots, att.feasible))
+            att = _counted(stats, cfg, n, self._probe(req, cfg, n, path, n, cfg.max_iterations, True, False))
             if att.feasible:
                 return n, att
         stats["seed_short_at"] = n_kin + 1  # the fastest path, short of data: the search gallops up from here
@@ -453,9 +450,7 @@ class CfcScaPlanner:
             if n >= n_hi:
                 break
             # fatrop alone, as the bisection's probes: IPOPT taking over a short horizon runs to its limit
-            att = self._probe(req, cfg, n, path_m, n, cfg.max_iterations, True, False)
-            stats["iterations"] += att.iterations
-            stats["probes"].append((n * cfg.interval_slots, cfg.interval_slots, att.feasible))
+            att = _counted(stats, cfg, n, self._probe(req, cfg, n, path_m, n, cfg.max_iterations, True, False))
             last = att
             if att.feasible:
                 return self._bisect(req, cfg, att, n, max(lo, n_lo), stats)
@@ -546,9 +541,9 @@ class CfcScaPlanner:
         n_lo = max(0, math.floor(remaining_lower_bound_s(req) / (cfg.interval_slots * dt)) - 1)
         seeded = None if self.fixed_horizon else self._kinematic_seed(req, cfg, n_hi, stats)
         if self.fixed_horizon:  # §3–4 of the paper: the SCA at the initial path's K
-            att = self._probe(req, cfg, n_hi, path.position_m, n_hi, cfg.max_iterations, False)
-            stats["iterations"] += att.iterations
-            stats["probes"].append((n_hi * cfg.interval_slots, cfg.interval_slots, att.feasible))
+            att = _counted(
+                stats, cfg, n_hi, self._probe(req, cfg, n_hi, path.position_m, n_hi, cfg.max_iterations, False)
+            )
             best, best_n, last = (att if att.feasible else None), n_hi, att
         elif seeded is not None:  # the fastest path already collects the data: search below it only
             n_kin, att = seeded
@@ -582,9 +577,12 @@ class CfcScaPlanner:
         n_hi = slots // m
         # every probe stops at its first verified iterate (a verdict is all the search needs from it); the
         # horizon found is then polished to convergence, as on the coarse grid
-        att = self._probe(req, fine, n_hi, coarse.trajectory.position_m, n_hi, fine.max_iterations, True)
-        stats["iterations"] += att.iterations
-        stats["probes"].append((n_hi * m, m, att.feasible))
+        att = _counted(
+            stats,
+            fine,
+            n_hi,
+            self._probe(req, fine, n_hi, coarse.trajectory.position_m, n_hi, fine.max_iterations, True),
+        )
         if not att.feasible:
             log.info(
                 "%s: the fine grid did not verify the coarse plan (%s); keeping the coarse one", self.name, att.reason
@@ -598,9 +596,12 @@ class CfcScaPlanner:
         best, hi = att, n_hi
         while hi - lo > 1:
             mid = (lo + hi) // 2
-            a = self._probe(req, fine, mid, best.trajectory.position_m, n_hi, fine.max_iterations, True)
-            stats["iterations"] += a.iterations
-            stats["probes"].append((mid * m, m, a.feasible))
+            a = _counted(
+                stats,
+                fine,
+                mid,
+                self._probe(req, fine, mid, best.trajectory.position_m, n_hi, fine.max_iterations, True),
+            )
             if a.feasible:
                 hi, best = mid, a
             else:
@@ -633,9 +634,12 @@ class CfcScaPlanner:
         stats: dict = {"iterations": 0, "probes": []}
         att: _Attempt | None = None
         for active, steps in [*earlier, (keep, 1), (keep + 1, 2), (longer, 3)]:  # (intervals, × warm_iterations)
-            att = self._warm(req, previous, elapsed, active, steps * self.warm_iterations, robust=active >= keep)
-            stats["iterations"] += att.iterations
-            stats["probes"].append((active * cfg.interval_slots, cfg.interval_slots, att.feasible))
+            att = _counted(
+                stats,
+                cfg,
+                active,
+                self._warm(req, previous, elapsed, active, steps * self.warm_iterations, robust=active >= keep),
+            )
             if att.feasible:
                 path, k = previous.initial_path_m, previous.paper_slots
                 return self._result(req, att, SolveStatus.FEASIBLE, t_start, stats, path, k, "warm")
@@ -672,6 +676,13 @@ class CfcScaPlanner:
             states[k] = np.concatenate([st.position_m, st.velocity_m_s * factor, st.acceleration_m_s2 * factor**2])
         guess = prob.guess(states, np.zeros((prob.n, 3)))
         return self._sca(req, prob, active, ref, guess, iterations, True, robust)
+
+
+def _counted(stats: dict, cfg: ScaConfig, active: int, att: _Attempt) -> _Attempt:
+    """``att``, counted in the search's ``stats``: its iterations, and its probe (horizon in slots, grid, verified)."""
+    stats["iterations"] += att.iterations
+    stats["probes"].append((active * cfg.interval_slots, cfg.interval_slots, att.feasible))
+    return att
 
 
 def _uncertain(req: PlanRequest) -> bool:
