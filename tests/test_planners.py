@@ -124,6 +124,25 @@ def test_impossible_mission_fails_and_is_not_usable(reference: Mission) -> None:
     assert plan.detail
 
 
+def test_a_cold_plan_searches_no_horizon_longer_than_the_time_left(reference: Mission) -> None:
+    """A mission nothing verifies on widens the search past the initial path's horizon; with the time the
+    flight has left given (``max_duration_s``), no probe goes past it."""
+    mission = reference.with_node_power(1e-4)
+    req = PlanRequest.initial(mission, oracle=True)
+    slot_s = mission.planner.slot_s
+    unbounded = make_planner("cfc-sca-fast", mission).plan(req)
+    limit_s = 0.5 * max(p[0] for p in unbounded.probes) * slot_s  # half the longest horizon it searched
+    bounded = make_planner("cfc-sca-fast", mission).plan(replace(req, max_duration_s=limit_s))
+    assert not bounded.usable and bounded.probes
+    assert max(p[0] for p in bounded.probes) * slot_s <= limit_s + 1e-9
+    assert bounded.detail
+
+
+def test_a_request_rejects_a_time_limit_that_is_not_positive(reference: Mission) -> None:
+    with pytest.raises(ValueError, match="max_duration_s"):
+        replace(PlanRequest.initial(reference), max_duration_s=0.0)
+
+
 def test_unknown_planner_is_a_clear_error(reference: Mission) -> None:
     from companion.planning.planners import PlannerError
 

@@ -324,7 +324,10 @@ class FlightLoop:
             nodes, jammers = self.truth
         else:
             nodes, jammers = self.ingest.models()
-        return PlanRequest(self.mission, start, t0, nodes, jammers, self.ingest.remaining_bits())
+        # the time left before the limit ends the mission, from this plan's start: no longer plan is worth searching
+        elapsed_s = t0 - self.stats.mission_start_s if self.stats.mission_start_s is not None else 0.0
+        left_s = max(self.cfg.time_limit_s - elapsed_s, 1.0)
+        return PlanRequest(self.mission, start, t0, nodes, jammers, self.ingest.remaining_bits(), left_s)
 
     def _safe(self, plan: Plan) -> list[str]:
         return violations(self.mission, plan.trajectory)

@@ -52,8 +52,6 @@ log = logging.getLogger(__name__)
 WARM_STRETCH = 0.1
 #: Every this many warm replans, one first tries to arrive one interval earlier.
 SHORTEN_EVERY = 5
-#: How far ahead a failed plan looks for evidence that the mission cannot be done (the companion's time limit).
-FEASIBILITY_HORIZON_S = 600.0
 #: The horizons a cold plan probes above the fastest path when that path is short of data, × its duration.
 GALLOP = (1.1, 1.25, 1.5, 2.0)
 
@@ -138,6 +136,8 @@ class CfcScaPlanner:
         t0 = time.perf_counter()
         path = self.initial(req)
         top = n_hi = intervals_for(path.slots * self.mission.planner.slot_s, self.mission, self.coarse)
+        if not self.fixed_horizon:  # as the search: no longer than the flight has left
+            top = n_hi = min(n_hi, _longest(req, self.coarse))
         direct = None if self.fixed_horizon else self._direct_seed(req, self.coarse)
         # where a search that finds nothing near the fastest path starts: the shorter seed (see _seeded_search)
         self.problem(self.coarse, min(n_hi, direct[0]) if direct is not None else n_hi)
@@ -315,12 +315,15 @@ class CfcScaPlanner:
         stats: dict,
         widen: bool = True,
     ) -> tuple[_Attempt | None, int, _Attempt]:
-        """Smallest feasible number of intervals in (n_lo, n_hi], by bisection; ``widen``: past n_hi too."""
+        """Smallest feasible number of intervals in (n_lo, n_hi], by bisection; ``widen``: past n_hi too, up to
+        the time the flight has left (``req.max_duration_s``)."""
         best: _Attempt | None = None
         best_n = n_hi
         last: _Attempt | None = None
-        for grow in (1.0, 1.3, 1.7) if widen else (1.0,):  # the upper end first, widened if the SCA cannot meet it
-            n = math.ceil(n_hi * grow)
+        n_max = _longest(req, cfg)
+        # the upper end first, widened if the SCA cannot meet it
+        horizons = [min(math.ceil(n_hi * grow), n_max) for grow in ((1.0, 1.3, 1.7) if widen else (1.0,))]
+        for n in dict.fromkeys(horizons):
             att = _counted(stats, cfg, n, self._probe(req, cfg, n, path_m, n, cfg.max_iterations, True))
             last = att
             if att.feasible:
@@ -358,7 +361,8 @@ class CfcScaPlanner:
         if self.initial is not cfc_initial_path:
             return None
         direct = correct(direct_initial_path(req), req)
-        return intervals_for(direct.slots * self.mission.planner.slot_s, self.mission, cfg), direct.position_m
+        n = intervals_for(direct.slots * self.mission.planner.slot_s, self.mission, cfg)
+        return min(n, _longest(req, cfg)), direct.position_m
 
     def _seeded_search(
         self,
@@ -537,7 +541,10 @@ class CfcScaPlanner:
         path = self.initial(req)
         paper_slots = path.slots
         stats: dict = {"iterations": 0, "probes": []}
+        # the paper's K, or the time the flight has left when that is shorter (a longer plan would time out)
         n_hi = intervals_for(paper_slots * dt, self.mission, cfg)
+        if not self.fixed_horizon:
+            n_hi = min(n_hi, _longest(req, cfg))
         n_lo = max(0, math.floor(remaining_lower_bound_s(req) / (cfg.interval_slots * dt)) - 1)
         seeded = None if self.fixed_horizon else self._kinematic_seed(req, cfg, n_hi, stats)
         if self.fixed_horizon:  # §3–4 of the paper: the SCA at the initial path's K
@@ -555,7 +562,7 @@ class CfcScaPlanner:
             best, best_n, last = self._seeded_search(req, cfg, path.position_m, n_hi, n_lo, refine, stats, galloped)
         if best is None:
             # evidence, when the mission cannot be done
-            why = infeasible_reasons(req, FEASIBILITY_HORIZON_S) if explain else []
+            why = infeasible_reasons(req, req.max_duration_s) if explain else []
             detail = "infeasible: " + "; ".join(why) if why else last.reason
             log.warning("%s: no feasible plan (%s)", self.name, detail)
             return self._result(req, last, SolveStatus.FAILED, t_start, stats, path.position_m, paper_slots, detail)
@@ -683,6 +690,11 @@ def _counted(stats: dict, cfg: ScaConfig, active: int, att: _Attempt) -> _Attemp
     stats["iterations"] += att.iterations
     stats["probes"].append((active * cfg.interval_slots, cfg.interval_slots, att.feasible))
     return att
+
+
+def _longest(req: PlanRequest, cfg: ScaConfig) -> int:
+    """The most intervals a cold plan from ``req`` searches: the time the flight has left."""
+    return intervals_for(req.max_duration_s, req.mission, cfg)
 
 
 def _uncertain(req: PlanRequest) -> bool:

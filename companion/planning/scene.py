@@ -2,8 +2,8 @@
 
 A :class:`PlanRequest` is a pure value: the mission, the UAV state at the
 plan's start, the mission time of that start, the motion models of every node
-and jammer (ground truth for the oracle, tracker predictions online) and the
-data each node still has to deliver.
+and jammer (ground truth for the oracle, tracker predictions online), the
+data each node still has to deliver and the longest plan worth making.
 """
 
 from __future__ import annotations
@@ -17,6 +17,9 @@ from companion.model.mission import Mission
 from companion.model.motion import MotionModel, Static, truth_models
 from companion.model.radio import Channel
 
+#: The longest plan worth making when the caller gives no time limit (s): the companion's default.
+DEFAULT_MAX_DURATION_S = 600.0
+
 
 @dataclass(frozen=True)
 class PlanRequest:
@@ -26,9 +29,13 @@ class PlanRequest:
     nodes: tuple[MotionModel, ...]
     jammers: tuple[MotionModel, ...]
     remaining_bits: np.ndarray  # (N,) bit
+    #: The time the flight has left before it gives up (s): a cold plan searches no longer horizon
+    max_duration_s: float = DEFAULT_MAX_DURATION_S
     channel: Channel = field(init=False)
 
     def __post_init__(self) -> None:
+        if not self.max_duration_s > 0.0:
+            raise ValueError(f"max_duration_s must be > 0, got {self.max_duration_s}")
         object.__setattr__(self, "channel", Channel.from_mission(self.mission))
 
     @property
