@@ -138,6 +138,28 @@ def test_a_cold_plan_searches_no_horizon_longer_than_the_time_left(reference: Mi
     assert bounded.detail
 
 
+@pytest.mark.slow
+def test_a_prediction_that_carries_a_node_out_of_reach_is_no_evidence_the_mission_cannot_be_done(
+    reference: Mission,
+) -> None:
+    """A failed first plan ends the flight when it comes with evidence; evidence that holds on the prediction
+    only (here a node extrapolated out of the geofence at 60 m/s) is not given: the flight retries instead."""
+    from companion.model.motion import ConstantVelocity
+    from companion.planning.feasibility import infeasible_reasons
+
+    req = PlanRequest.initial(reference)
+    node_m = np.asarray(reference.nodes[0].position_m, dtype=float)
+    fleeing = replace(req, nodes=(ConstantVelocity(node_m, (60.0, 0.0, 0.0)),), max_duration_s=60.0)
+    assert infeasible_reasons(fleeing, 600.0)  # the prediction alone shows it out of reach
+    plan = make_planner("cfc-sca-fast", reference).plan(fleeing)
+    assert not plan.usable
+    assert not plan.detail.startswith("infeasible"), plan.detail
+    # a node that cannot clear the threshold anywhere is evidence either way
+    weak = reference.with_node_power(1e-4)
+    weak_req = replace(PlanRequest.initial(weak), nodes=fleeing.nodes, max_duration_s=60.0)
+    assert make_planner("cfc-sca-fast", weak).plan(weak_req).detail.startswith("infeasible")
+
+
 def test_a_request_rejects_a_time_limit_that_is_not_positive(reference: Mission) -> None:
     with pytest.raises(ValueError, match="max_duration_s"):
         replace(PlanRequest.initial(reference), max_duration_s=0.0)

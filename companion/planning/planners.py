@@ -25,6 +25,7 @@ import numpy as np
 
 from companion.model.kinematics import Trajectory, rollout
 from companion.model.mission import Mission
+from companion.model.motion import Static
 from companion.planning import uncertainty
 from companion.planning.corridor import InitialPath, direct_initial_path, initial_path
 from companion.planning.feasibility import infeasible_reasons
@@ -52,6 +53,12 @@ log = logging.getLogger(__name__)
 WARM_STRETCH = 0.1
 #: Every this many warm replans, one first tries to arrive one interval earlier.
 SHORTEN_EVERY = 5
+#: How far ahead a failed plan looks for evidence that the mission cannot be done: the companion's default time
+#: limit, not the time a flight has left (``PlanRequest.max_duration_s``). The evidence is on the predicted
+#: motion, and a shorter look on a constant-velocity extrapolation showed a node short of data that the flight
+#: could have reached (random-1-0042 over 300 s: "n4: at most 165.5 kbit"; feasible on the true motion), and the
+#: flight ended on it.
+FEASIBILITY_HORIZON_S = 600.0
 #: The horizons a cold plan probes above the fastest path when that path is short of data, × its duration.
 GALLOP = (1.1, 1.25, 1.5, 2.0)
 
@@ -562,7 +569,7 @@ class CfcScaPlanner:
             best, best_n, last = self._seeded_search(req, cfg, path.position_m, n_hi, n_lo, refine, stats, galloped)
         if best is None:
             # evidence, when the mission cannot be done
-            why = infeasible_reasons(req, req.max_duration_s) if explain else []
+            why = _evidence(req) if explain else []
             detail = "infeasible: " + "; ".join(why) if why else last.reason
             log.warning("%s: no feasible plan (%s)", self.name, detail)
             return self._result(req, last, SolveStatus.FAILED, t_start, stats, path.position_m, paper_slots, detail)
@@ -690,6 +697,28 @@ def _counted(stats: dict, cfg: ScaConfig, active: int, att: _Attempt) -> _Attemp
     stats["iterations"] += att.iterations
     stats["probes"].append((active * cfg.interval_slots, cfg.interval_slots, att.feasible))
     return att
+
+
+def _evidence(req: PlanRequest) -> list[str]:
+    """Why the mission cannot be done from ``req`` (empty: not shown), on the predicted motion and, when that
+    shows it, on every node and jammer held where it is predicted now too: a failed first plan ends the flight
+    on this, and a constant-velocity extrapolation over the horizon can carry a node out of reach that the flight
+    would find (random-1-0042: "n1: the best achievable rate over the horizon is 0 bps"; feasible on the true
+    motion). Evidence that holds both ways is kept."""
+    horizon_s = max(req.max_duration_s, FEASIBILITY_HORIZON_S)
+    why = infeasible_reasons(req, horizon_s)
+    if not why:
+        return why
+    now = np.array([req.t0_s])
+    held = replace(
+        req,
+        nodes=tuple(Static(m.position_m(now)[0]) for m in req.nodes),
+        jammers=tuple(Static(m.position_m(now)[0]) for m in req.jammers),
+    )
+    if not infeasible_reasons(held, horizon_s):
+        log.info("no evidence with the world held as it is now: %s on the prediction alone", "; ".join(why))
+        return []
+    return why
 
 
 def _longest(req: PlanRequest, cfg: ScaConfig) -> int:
