@@ -200,6 +200,7 @@ def aggregate(results: dict[str, Any]) -> dict[str, Any]:
             "success_ci95": [lo, hi],
             "incursions": sum(1 for r in rs if r.get("incursion")),
             "limit_violations": sum(1 for r in rs if r.get("limit_violations")),
+            "by_nodes": _by_nodes(feasible),
             "time_ratio_lower_bound": quantiles(ratios),
             "time_ratio_oracle": quantiles(vs_oracle),
             "ratios": ratios,
@@ -225,6 +226,22 @@ def aggregate(results: dict[str, Any]) -> dict[str, Any]:
                 for r in rs
                 if r.get("limit_violations")
             ],
+        }
+    return out
+
+
+def _by_nodes(feasible: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Feasible missions, completed ones and the success rate (Wilson 95 %) per number of nodes (string keys, as
+    JSON has them), from the rows' ``bits_required``."""
+    out: dict[str, dict[str, Any]] = {}
+    for n in sorted({len(r["bits_required"]) for r in feasible}):
+        rs = [r for r in feasible if len(r["bits_required"]) == n]
+        done = sum(1 for r in rs if r.get("completed"))
+        out[str(n)] = {
+            "feasible": len(rs),
+            "completed": done,
+            "success_rate": done / len(rs),
+            "success_ci95": wilson(done, len(rs)),
         }
     return out
 
@@ -291,6 +308,15 @@ def write_docs(results: dict[str, Any], aggregated: dict[str, Any], md_path: Pat
             f"Limit violations: {a['limit_violations']} (goal 0: {_verdict(a['limit_violations'] == 0)}). "
             f"Campaign size: {a['missions']} missions (goal ≥ 200: {_verdict(a['missions'] >= 200)})."
         )
+    lines += ["", "## By number of nodes", "", "| planner | nodes | feasible | completed | success rate | 95 % CI |"]
+    lines.append("|---|---|---|---|---|---|")
+    for planner, a in aggregated["planners"].items():
+        for n, b in a["by_nodes"].items():
+            lo, hi = b["success_ci95"]
+            lines.append(
+                f"| {planner} | {n} | {b['feasible']} | {b['completed']} | {b['success_rate']:.1%} "
+                f"| {lo:.1%}–{hi:.1%} |"
+            )
     lines += [
         "",
         f"Limit violations count the flown truth beyond {SPEED_ALLOWANCE:g}× the speed limit, {ACCEL_ALLOWANCE:g}× "

@@ -108,6 +108,11 @@ def test_a_small_campaign_and_its_aggregate(tmp_path: Path) -> None:
     assert sorted(f["mission_file"] for f in agg["failures"]) == sorted(
         r["mission_file"] for r in feasible if not r["completed"]
     )
+    by_nodes = agg["by_nodes"]  # the same missions, split by their number of nodes
+    assert sum(b["feasible"] for b in by_nodes.values()) == len(feasible)
+    assert sum(b["completed"] for b in by_nodes.values()) == len(done)
+    for n, b in by_nodes.items():
+        assert b["feasible"] == sum(len(r["bits_required"]) == int(n) for r in feasible)
     ratios = sorted(r["mission_time_s"] / r["lower_bound_s"] for r in done)
     assert sorted(agg["ratios"]) == pytest.approx(ratios)
     assert all(ratio >= 1.0 for ratio in ratios)  # nothing beats the kinematic lower bound
@@ -124,6 +129,7 @@ def test_a_small_campaign_and_its_aggregate(tmp_path: Path) -> None:
     text = docs.read_text()
     assert f"{agg['completed_feasible']} of {agg['feasible']} feasible missions completed" in text
     assert (docs.parent / "figures" / "mc" / "time_ratios.png").stat().st_size > 5000
+    assert "## By number of nodes" in text
     assert "## Limit violations" in text and text.count("`missions/") >= len(agg["failures"])
 
 
