@@ -88,7 +88,8 @@ def violations(mission: Mission, s: dict[str, Any]) -> list[str]:
     if lo < u.min_alt_m - ALTITUDE_ALLOWANCE_M or hi > u.max_alt_m + ALTITUDE_ALLOWANCE_M:
         out.append(f"altitude {lo:.1f}–{hi:.1f} m")
     if s.get("geofence_ok") is False:
-        out.append("geofence")
+        excess = s.get("geofence_excess_m")
+        out.append(f"geofence ({excess:.2f} m out)" if excess is not None else "geofence")
     return out
 
 

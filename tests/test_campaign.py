@@ -7,6 +7,7 @@ import json
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import MISSIONS
 
@@ -23,6 +24,23 @@ def test_wilson_known_answers() -> None:
     assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
     lo, hi = campaign.wilson(50, 100)
     assert lo == pytest.approx(0.4038, abs=1e-4) and hi == pytest.approx(0.5962, abs=1e-4)
+
+
+def test_a_flight_that_leaves_the_geofence_says_how_far() -> None:
+    from companion.flight.metrics import flight_metrics
+
+    mission = Mission.from_file(MISSIONS / "reference.toml")
+    (x0, y0), (x1, y1) = mission.uav.geofence_m
+    z_m = mission.uav.start_m[2]
+    t = np.arange(4.0)
+    inside = np.array([[x0 + 1.0, y0 + 1.0, z_m], [x1 - 1.0, y0 + 1.0, z_m], [x1, y1, z_m], [x0, y1, z_m]])
+    out = inside.copy()
+    out[2] = [x1 + 3.0, y1 + 4.0, z_m]  # 5 m past the corner
+    v = np.zeros_like(inside)
+    ok, bad = flight_metrics(mission, t, inside, v), flight_metrics(mission, t, out, v)
+    assert ok["geofence_ok"] and ok["geofence_excess_m"] == 0.0
+    assert not bad["geofence_ok"] and bad["geofence_excess_m"] == pytest.approx(5.0)
+    assert campaign.violations(mission, bad) == ["geofence (5.00 m out)"]
 
 
 def test_a_mission_that_never_started_has_no_limit_violation_from_its_take_off() -> None:

@@ -41,6 +41,14 @@ def flight_metrics(
         altitude_range_m=[float(p[:, 2].min()), float(p[:, 2].max())],
         energy=float(np.sum(np.linalg.norm(a, axis=1) * np.diff(t))),
         geofence_ok=bool(np.all((p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1))),
+        # how far outside it the flight went (m, horizontal; 0 inside): a report can tell a tracking overshoot
+        # at a plan along the fence from a flight that left it
+        geofence_excess_m=float(
+            np.hypot(
+                np.maximum.reduce([x0 - p[:, 0], p[:, 0] - x1, np.zeros(len(p))]),
+                np.maximum.reduce([y0 - p[:, 1], p[:, 1] - y1, np.zeros(len(p))]),
+            ).max()
+        ),
         end_error_m=float(np.linalg.norm(p[-1] - np.asarray(mission.uav.end_m))),
     )
     return out
