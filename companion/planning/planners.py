@@ -43,7 +43,7 @@ from companion.planning.sca import (
     ladder_sizes,
     subproblem,
 )
-from companion.planning.scene import PlanRequest
+from companion.planning.scene import DEFAULT_MAX_DURATION_S, PlanRequest
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +58,7 @@ SHORTEN_EVERY = 5
 #: motion, and a shorter look on a constant-velocity extrapolation showed a node short of data that the flight
 #: could have reached (random-1-0042 over 300 s: "n4: at most 165.5 kbit"; feasible on the true motion), and the
 #: flight ended on it.
-FEASIBILITY_HORIZON_S = 600.0
+FEASIBILITY_HORIZON_S = DEFAULT_MAX_DURATION_S
 #: The horizons a cold plan probes above the fastest path when that path is short of data, × its duration.
 GALLOP = (1.1, 1.25, 1.5, 2.0)
 
@@ -141,10 +141,7 @@ class CfcScaPlanner:
         computation but takes seconds, so the companion does it before flight.
         """
         t0 = time.perf_counter()
-        path = self.initial(req)
-        top = n_hi = intervals_for(path.slots * self.mission.planner.slot_s, self.mission, self.coarse)
-        if not self.fixed_horizon:  # as the search: no longer than the flight has left
-            top = n_hi = min(n_hi, _longest(req, self.coarse))
+        top = n_hi = self._upper_end(req, self.initial(req), self.coarse)
         direct = None if self.fixed_horizon else self._direct_seed(req, self.coarse)
         # where a search that finds nothing near the fastest path starts: the shorter seed (see _seeded_search)
         self.problem(self.coarse, min(n_hi, direct[0]) if direct is not None else n_hi)
@@ -363,6 +360,12 @@ class CfcScaPlanner:
                 lo = mid
         return best, hi, best
 
+    def _upper_end(self, req: PlanRequest, path: InitialPath, cfg: ScaConfig) -> int:
+        """The search's upper end, in intervals: the initial path's K (the paper's), or the time the flight has
+        left when that is shorter (a longer plan would time out; the paper's protocol keeps its K)."""
+        n = intervals_for(path.slots * self.mission.planner.slot_s, self.mission, cfg)
+        return n if self.fixed_horizon else min(n, _longest(req, cfg))
+
     def _direct_seed(self, req: PlanRequest, cfg: ScaConfig) -> tuple[int, np.ndarray] | None:
         """The "low and early" seed of Algorithm 1's planners: its intervals and positions (K+1, 3) ENU m."""
         if self.initial is not cfc_initial_path:
@@ -548,10 +551,7 @@ class CfcScaPlanner:
         path = self.initial(req)
         paper_slots = path.slots
         stats: dict = {"iterations": 0, "probes": []}
-        # the paper's K, or the time the flight has left when that is shorter (a longer plan would time out)
-        n_hi = intervals_for(paper_slots * dt, self.mission, cfg)
-        if not self.fixed_horizon:
-            n_hi = min(n_hi, _longest(req, cfg))
+        n_hi = self._upper_end(req, path, cfg)
         n_lo = max(0, math.floor(remaining_lower_bound_s(req) / (cfg.interval_slots * dt)) - 1)
         seeded = None if self.fixed_horizon else self._kinematic_seed(req, cfg, n_hi, stats)
         if self.fixed_horizon:  # §3–4 of the paper: the SCA at the initial path's K
