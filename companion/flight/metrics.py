@@ -35,20 +35,21 @@ def flight_metrics(
         return out
     a = np.diff(v, axis=0) / np.diff(t)[:, None]
     (x0, y0), (x1, y1) = mission.uav.geofence_m
+    # how far outside the fence the flight went (m, horizontal; 0 inside, the fence's edge included): a report
+    # can tell a tracking overshoot at a plan along the fence from a flight that left it
+    excess_m = float(
+        np.hypot(
+            np.maximum.reduce([x0 - p[:, 0], p[:, 0] - x1, np.zeros(len(p))]),
+            np.maximum.reduce([y0 - p[:, 1], p[:, 1] - y1, np.zeros(len(p))]),
+        ).max()
+    )
     out.update(
         max_speed_m_s=float(np.linalg.norm(v, axis=1).max()),
         max_accel_m_s2=float(np.linalg.norm(a, axis=1).max()),
         altitude_range_m=[float(p[:, 2].min()), float(p[:, 2].max())],
         energy=float(np.sum(np.linalg.norm(a, axis=1) * np.diff(t))),
-        geofence_ok=bool(np.all((p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1))),
-        # how far outside it the flight went (m, horizontal; 0 inside): a report can tell a tracking overshoot
-        # at a plan along the fence from a flight that left it
-        geofence_excess_m=float(
-            np.hypot(
-                np.maximum.reduce([x0 - p[:, 0], p[:, 0] - x1, np.zeros(len(p))]),
-                np.maximum.reduce([y0 - p[:, 1], p[:, 1] - y1, np.zeros(len(p))]),
-            ).max()
-        ),
+        geofence_ok=excess_m == 0.0,
+        geofence_excess_m=excess_m,
         end_error_m=float(np.linalg.norm(p[-1] - np.asarray(mission.uav.end_m))),
     )
     return out
