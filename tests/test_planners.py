@@ -13,7 +13,7 @@ from conftest import MISSIONS, mission_dict
 
 from companion.model.mission import Mission
 from companion.planning.kinematic import kinematic_limit
-from companion.planning.planners import PLANNERS, Planner, make_planner
+from companion.planning.planners import IMPROVEMENT, PLANNERS, Planner, fallback, make_planner
 from companion.planning.sca import SolveStatus
 from companion.planning.scene import PlanRequest
 
@@ -224,3 +224,32 @@ def test_the_search_gallops_up_to_the_horizon_the_bisection_down_finds(
         for k in (down.paper_slots, correct(direct_initial_path(req), req).slots)
     ]
     assert max(p[0] for p in down.probes) == min(seeds) * coarse.interval_slots
+
+
+def test_a_warm_replan_short_of_data_is_flown_when_it_misses_less_than_the_plan_it_replaces(
+    reference: Mission,
+) -> None:
+    planner = make_planner("cfc-sca-fast", reference)
+    req = PlanRequest.initial(reference, oracle=True)
+    plan = planner.plan(req)
+    assert plan.usable, plan.detail
+    t = 5.0
+    owed = req.remaining_bits * 4.0  # four times the data the plan was made for: a warm replan cannot collect it all
+    warm = replace(req, start=plan.trajectory.sample(t), t0_s=t, remaining_bits=owed)
+    truth = mission_dict(REFERENCE)
+
+    def missing(p: object) -> float:  # counted by the independent channel code, on the true motion
+        got = expected_data_bits(truth, p.to_json(reference))["n1"]  # type: ignore[attr-defined]
+        return max(float(owed[0]) - got, 0.0)
+
+    new = planner.replan(warm, plan)
+    kept = fallback(plan, warm, 0.0, "")  # the plan flown on from t, which the loop flies when a replan fails
+    assert new.status is SolveStatus.IMPROVED and new.usable, new.detail
+    assert missing(new) > 0.0
+    assert missing(new) <= (1.0 - IMPROVEMENT) * missing(kept)
+    # within every limit, from the replan's start (not the mission's) to the end at rest
+    bad = [v for v in violations(truth, new.to_json(reference)) if "start" not in v]
+    assert [v for v in bad if not v.startswith("node")] == []
+    np.testing.assert_allclose(new.trajectory.position_m[0], warm.start.position_m, atol=1e-9)
+    # owed what it can collect, the same replan is feasible, not merely improved
+    assert planner.replan(replace(warm, remaining_bits=req.remaining_bits * 0.5), plan).status is SolveStatus.FEASIBLE

@@ -46,6 +46,7 @@ from companion.model.motion import TimeShifted, truth_models
 from companion.planning.plan import Plan
 from companion.planning.planners import Planner
 from companion.planning.safety import violations
+from companion.planning.sca import SolveStatus
 from companion.planning.scene import PlanRequest
 
 log = logging.getLogger(__name__)
@@ -182,6 +183,7 @@ def _no_sink(what: str, **values: Any) -> None:
 class Stats:
     replans: int = 0  # replan requests submitted (warm, cold and re-anchored)
     replans_adopted: int = 0
+    replans_improved: int = 0  # adopted short of data, as closer to collecting it than the plan they replaced
     replans_late: int = 0
     replans_reanchored: int = 0
     replans_rejected: int = 0  # failed, fallback or unsafe: never sent
@@ -487,6 +489,7 @@ class FlightLoop:
             self.next_plans = [p for p in self.next_plans if p.t0_s < plan.t0_s] + [plan]
         self._pending_anchor = None
         self.stats.replans_adopted += 1
+        self.stats.replans_improved += plan.status is SolveStatus.IMPROVED
         if kind is not RequestKind.FIRST and self._request_report_s > -math.inf:
             self.stats.report_to_plan_s.append(plan.t0_s - self._request_report_s)
         if kind is RequestKind.FIRST:
@@ -943,6 +946,7 @@ class FlightLoop:
             "mission_time_s": (s.completed_s - s.mission_start_s) if s.completed_s and s.mission_start_s else None,
             "replans": s.replans,
             "replans_adopted": s.replans_adopted,
+            "replans_improved": s.replans_improved,
             "replans_late": s.replans_late,
             "replans_reanchored": s.replans_reanchored,
             "replans_rejected": s.replans_rejected,

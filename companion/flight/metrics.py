@@ -95,6 +95,7 @@ def summarize(mission: Mission, truth: list[dict], companion: dict) -> dict[str,
     for key in (
         "replans",
         "replans_adopted",
+        "replans_improved",
         "replans_late",
         "replans_reanchored",
         "replans_rejected",

@@ -77,7 +77,9 @@ class Plan:
 
     @property
     def usable(self) -> bool:
-        return self.status in (SolveStatus.OPTIMAL, SolveStatus.FEASIBLE)
+        """Fit to fly: verified safe and collecting every node's data, or (``IMPROVED``) closer to it than the
+        plan it replaces."""
+        return self.status in (SolveStatus.OPTIMAL, SolveStatus.FEASIBLE, SolveStatus.IMPROVED)
 
     @property
     def mission_time_s(self) -> float:

@@ -59,6 +59,11 @@ SHORTEN_EVERY = 5
 #: could have reached (random-1-0042 over 300 s: "n4: at most 165.5 kbit"; feasible on the true motion), and the
 #: flight ended on it.
 FEASIBILITY_HORIZON_S = DEFAULT_MAX_DURATION_S
+#: A warm replan that is short of data is flown (``SolveStatus.IMPROVED``) when it misses at least this fraction
+#: less data than the previous plan flown on. Before, it failed, the old plan flew on further short, and the cold
+#: replan that followed took tens of seconds with five nodes; random-1-0076 collected nothing from a static node
+#: while 140 of its 140 replans were dropped.
+IMPROVEMENT = 0.02
 #: The horizons a cold plan probes above the fastest path when that path is short of data, × its duration.
 GALLOP = (1.1, 1.25, 1.5, 2.0)
 
@@ -92,6 +97,7 @@ class _Attempt:
     objective: float
     solution: SubSolution | None
     reason: str
+    shortfall_bits: float = math.inf  # data still missing over all nodes, as the check counts it (bit)
 
 
 class CfcScaPlanner:
@@ -266,8 +272,7 @@ class CfcScaPlanner:
             bits = expected_bits(req, traj)
             bad = violations(self.mission, traj)
             # with the uncertainty margin the data must be in even at the worst case (see uncertainty.py)
-            margin = self._sigmas > 0.0 and _uncertain(req)
-            counted = expected_bits(req, traj, self._sigmas) if margin else bits
+            counted = self._counted_bits(req, traj, bits)
             short = np.flatnonzero(counted < req.remaining_bits * (1 - 1e-9))
             feasible = not bad and short.size == 0
             converged = abs(prev_obj - sol.objective) <= cfg.tolerance * max(1.0, abs(sol.objective))
@@ -277,7 +282,7 @@ class CfcScaPlanner:
                 reason = f"data short for {', '.join(self.mission.nodes[i].id for i in short)}"
             else:
                 reason = ""
-            last = _Attempt(feasible, converged, traj, bits, it, sol.objective, sol, reason)
+            last = _Attempt(feasible, converged, traj, bits, it, sol.objective, sol, reason, _shortfall(req, counted))
             if feasible and (best is None or sol.objective < best.objective):
                 best = last
             if feasible and (converged or stop_when_feasible):
@@ -292,6 +297,13 @@ class CfcScaPlanner:
         out = best if best is not None else last
         assert out is not None
         return out
+
+    def _counted_bits(self, req: PlanRequest, traj: Trajectory, bits: np.ndarray | None = None) -> np.ndarray:
+        """The bits per node (N,) a plan is checked on: with the uncertainty margin, at the worst case (see
+        uncertainty.py); else ``bits`` (the expected bits, computed when not given)."""
+        if self._sigmas > 0.0 and _uncertain(req):
+            return expected_bits(req, traj, self._sigmas)
+        return expected_bits(req, traj) if bits is None else bits
 
     def _probe(
         self,
@@ -629,8 +641,11 @@ class CfcScaPlanner:
 
         Keeps the previous arrival time (real-time iteration: ``warm_iterations``
         SCA steps per replan, the SCA carrying on across replans). If that is not
-        verified feasible the plan is ``failed``: the caller decides whether to
-        plan cold (the flight loop does, with a cold request's lead time).
+        verified feasible, the attempt within the limits that is least short of data
+        is ``improved`` when it misses :data:`IMPROVEMENT` less data than the previous
+        plan flown on would, under the same predictions (the SCA then carries on from
+        it at the next replan); otherwise the plan is ``failed`` and the caller decides
+        whether to plan cold (the flight loop does, with a cold request's lead time).
         """
         t_start = time.perf_counter()
         self._sigmas = 0.0 if previous.margin_dropped else self.mission.planner.uncertainty_sigmas  # see _plan
@@ -647,6 +662,8 @@ class CfcScaPlanner:
         earlier = [(keep - 1, 1)] if keep > 1 and self._warm_count % SHORTEN_EVERY == 0 else []
         stats: dict = {"iterations": 0, "probes": []}
         att: _Attempt | None = None
+        closest: _Attempt | None = None  # the attempt within the limits that is least short of data
+        path, k = previous.initial_path_m, previous.paper_slots
         for active, steps in [*earlier, (keep, 1), (keep + 1, 2), (longer, 3)]:  # (intervals, × warm_iterations)
             att = _counted(
                 stats,
@@ -655,20 +672,23 @@ class CfcScaPlanner:
                 self._warm(req, previous, elapsed, active, steps * self.warm_iterations, robust=active >= keep),
             )
             if att.feasible:
-                path, k = previous.initial_path_m, previous.paper_slots
                 return self._result(req, att, SolveStatus.FEASIBLE, t_start, stats, path, k, "warm")
+            if att.reason.startswith("data short") and (closest is None or att.shortfall_bits < closest.shortfall_bits):
+                closest = att
         assert att is not None
+        if closest is not None:
+            # the previous plan flown on, as the loop would if this replan failed, under the same predictions
+            before = _shortfall(req, self._counted_bits(req, fallback(previous, req, 0.0, "").trajectory))
+            if closest.shortfall_bits <= (1.0 - IMPROVEMENT) * before:
+                detail = (
+                    f"warm, {closest.reason}: {closest.shortfall_bits / 1e3:.1f} kbit short, "
+                    f"the previous plan {before / 1e3:.1f} kbit"
+                )
+                log.info("%s: warm replan improved (%s)", self.name, detail)
+                return self._result(req, closest, SolveStatus.IMPROVED, t_start, stats, path, k, detail)
         log.info("%s: warm replan not verified (%s)", self.name, att.reason)
-        return self._result(
-            req,
-            att,
-            SolveStatus.FAILED,
-            t_start,
-            stats,
-            previous.initial_path_m,
-            previous.paper_slots,
-            f"warm replan not verified: {att.reason}",
-        )
+        detail = f"warm replan not verified: {att.reason}"
+        return self._result(req, att, SolveStatus.FAILED, t_start, stats, path, k, detail)
 
     def _warm(
         self, req: PlanRequest, previous: Plan, elapsed: float, active: int, iterations: int, robust: bool = True
@@ -697,6 +717,11 @@ def _counted(stats: dict, cfg: ScaConfig, active: int, att: _Attempt) -> _Attemp
     stats["iterations"] += att.iterations
     stats["probes"].append((active * cfg.interval_slots, cfg.interval_slots, att.feasible))
     return att
+
+
+def _shortfall(req: PlanRequest, counted: np.ndarray) -> float:
+    """The data still missing (bit) over all nodes when each collects ``counted`` (N,) bit."""
+    return float(np.sum(np.maximum(req.remaining_bits - counted, 0.0)))
 
 
 def _evidence(req: PlanRequest) -> list[str]:

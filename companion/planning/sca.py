@@ -55,6 +55,9 @@ log = logging.getLogger(__name__)
 class SolveStatus(Enum):
     OPTIMAL = "optimal"
     FEASIBLE = "feasible"
+    #: a warm replan that passes the independent check of the limits but is still short of data, and closer to
+    #: collecting it than the plan it replaces (under the same predictions): flown, as the old plan would be worse
+    IMPROVED = "improved"
     FALLBACK = "fallback"
     FAILED = "failed"
 
