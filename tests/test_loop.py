@@ -236,8 +236,59 @@ class Stuck:
     def replan(self, req: PlanRequest, previous: Plan) -> Plan:
         return self._failed()
 
-    def plan_cold(self, req: PlanRequest) -> Plan:
+    def plan_cold(self, req: PlanRequest, previous: Plan | None = None) -> Plan:
         return self._failed()
+
+
+class Owing(Stuck):
+    """A real planner whose warm replans come back ``improved`` (the previous plan re-sent, short of data) and whose
+    cold replans fail, each keeping the plan it was given to beat."""
+
+    def __init__(self, inner: Planner) -> None:
+        super().__init__(inner)
+        self.given: list[Plan | None] = []
+
+    def replan(self, req: PlanRequest, previous: Plan) -> Plan:
+        from dataclasses import replace
+
+        from companion.planning.planners import fallback
+        from companion.planning.sca import SolveStatus
+
+        return replace(fallback(previous, req, 0.0, "test"), status=SolveStatus.IMPROVED, detail="test: short")
+
+    def plan_cold(self, req: PlanRequest, previous: Plan | None = None) -> Plan:
+        self.given.append(previous)
+        return self._failed()
+
+
+def test_a_replan_short_of_data_is_flown_and_a_cold_one_still_tried(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Improved warm replans are adopted; as after a failed one, a cold replan is asked for (not within
+    cold_retry_s of one that failed), given the plan it must beat."""
+    from companion.flight import loop as flight_loop
+
+    asked: list[tuple[RequestKind, float]] = []
+    send = flight_loop.FlightLoop._send
+
+    def spy_send(self, kind, req, previous, now):
+        asked.append((kind, now))
+        return send(self, kind, req, previous, now)
+
+    monkeypatch.setattr(flight_loop.FlightLoop, "_send", spy_send)
+    planners: list[Owing] = []
+
+    def wrap(inner: Planner) -> Owing:
+        planners.append(Owing(inner))
+        return planners[-1]
+
+    mission = reference()
+    s = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC, wrap_planner=wrap).summary
+    colds = [t for k, t in asked if k is RequestKind.COLD]
+    retry_s = flight_loop.LoopConfig().cold_retry_s
+    assert s["completed"], s["exit"]  # the same trajectory, re-sent: flown to the end
+    assert s["replans_improved"] >= 10 and s["replans_improved"] == s["replans_adopted"] - 1
+    assert len(colds) >= 3 and all(b - a >= retry_s for a, b in itertools.pairwise(colds))
+    given = planners[0].given
+    assert len(given) == len(colds) and all(p is not None and p.usable for p in given)
 
 
 def test_a_cold_replan_that_found_nothing_is_not_asked_for_again_at_once(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -226,7 +226,8 @@ def test_the_search_gallops_up_to_the_horizon_the_bisection_down_finds(
     assert max(p[0] for p in down.probes) == min(seeds) * coarse.interval_slots
 
 
-def test_a_warm_replan_short_of_data_is_flown_when_it_misses_less_than_the_plan_it_replaces(
+@pytest.mark.slow
+def test_a_replan_short_of_data_is_flown_when_it_misses_less_than_the_plan_it_replaces(
     reference: Mission,
 ) -> None:
     planner = make_planner("cfc-sca-fast", reference)
@@ -253,3 +254,16 @@ def test_a_warm_replan_short_of_data_is_flown_when_it_misses_less_than_the_plan_
     np.testing.assert_allclose(new.trajectory.position_m[0], warm.start.position_m, atol=1e-9)
     # owed what it can collect, the same replan is feasible, not merely improved
     assert planner.replan(replace(warm, remaining_bits=req.remaining_bits * 0.5), plan).status is SolveStatus.FEASIBLE
+    # a cold replan with no more time than the plan it replaces has left cannot collect it either: its probe
+    # least short of data is flown when it beats that plan; given the time, it collects everything
+    left_s = plan.trajectory.duration_s - t + 3.0
+    cold = planner.plan_cold(replace(warm, max_duration_s=left_s), plan)  # type: ignore[attr-defined]
+    assert cold.status is SolveStatus.IMPROVED, cold.detail
+    assert 0.0 < missing(cold) <= (1.0 - IMPROVEMENT) * missing(kept)
+    assert cold.trajectory.duration_s <= left_s + 1e-9
+    bad = [v for v in violations(truth, cold.to_json(reference)) if "start" not in v]
+    assert [v for v in bad if not v.startswith("node")] == []
+    assert planner.plan_cold(replace(warm, max_duration_s=left_s)).status is SolveStatus.FAILED  # type: ignore
+    whole = planner.plan_cold(warm, plan)  # type: ignore[attr-defined]
+    assert whole.status in (SolveStatus.OPTIMAL, SolveStatus.FEASIBLE), whole.detail
+    assert missing(whole) <= 1e-6 * owed[0]

@@ -102,7 +102,8 @@ def _solve(planner: Planner, kind: RequestKind, req: PlanRequest, previous: Plan
             assert previous is not None
             plan = planner.replan(req, previous)
         elif kind is RequestKind.COLD:
-            plan = getattr(planner, "plan_cold", planner.plan)(req)
+            # the plan flown on if this one fails: a cold replan less short of data than it is flown instead
+            plan = planner.plan_cold(req, previous) if hasattr(planner, "plan_cold") else planner.plan(req)
         else:
             plan = planner.plan(req)
         if kind is RequestKind.FIRST and plan.usable and hasattr(planner, "prepare_replans"):

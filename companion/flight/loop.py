@@ -448,7 +448,16 @@ class FlightLoop:
             self._early = (req, plan)
             self.sink("event", text=f"first plan ready during {self.phase.value}: {plan.trajectory.duration_s:.1f} s")
             return
+        adopted = self.stats.replans_adopted
         self._adopt(kind, req, plan, now, early=kind is RequestKind.FIRST and req is self._climb_request)
+        if (
+            kind is RequestKind.WARM
+            and plan.status is SolveStatus.IMPROVED
+            and self.stats.replans_adopted > adopted
+            and now >= self._next_cold
+        ):
+            # flown, but still short of data: a cold plan may reach what the warm one cannot (as after a failure)
+            self._submit(RequestKind.COLD, now, None)
 
     def _adopt(self, kind: RequestKind, req: PlanRequest, plan: Plan, now: float, early: bool = False) -> None:
         """Switch the stream to a checked plan (re-timed, re-anchored or dropped when it cannot be joined);
@@ -551,7 +560,8 @@ class FlightLoop:
         self._next_replan = now + self.mission.planner.replan_period_s
         req = self._request(start, t0)
         self._measured_request = req if measured else None  # one request is in flight at a time
-        self._send(kind, req, previous, now)
+        # a cold replan is given the plan it would replace: one short of data can still beat it (Plan.usable)
+        self._send(kind, req, base if kind is RequestKind.COLD else previous, now)
 
     def _send(self, kind: RequestKind, req: PlanRequest, previous: Plan | None, now: float) -> None:
         self._request_generation[id(req)] = self._generation

@@ -84,9 +84,9 @@ class FaultyPlanner:
         self._before_solve()
         return self.inner.plan(req)
 
-    def plan_cold(self, req: PlanRequest) -> Plan:
+    def plan_cold(self, req: PlanRequest, previous: Plan | None = None) -> Plan:
         self._before_solve()
-        return getattr(self.inner, "plan_cold", self.inner.plan)(req)
+        return self.inner.plan_cold(req, previous) if hasattr(self.inner, "plan_cold") else self.inner.plan(req)
 
     def replan(self, req: PlanRequest, previous: Plan) -> Plan:
         self._before_solve()

@@ -517,14 +517,16 @@ class CfcScaPlanner:
     def plan(self, req: PlanRequest) -> Plan:
         return self._plan(req, refine=True, explain=True)
 
-    def plan_cold(self, req: PlanRequest) -> Plan:
+    def plan_cold(self, req: PlanRequest, previous: Plan | None = None) -> Plan:
         """A cold replan in flight: the coarse search only (the fine grid takes seconds), not widened past the
         initial path's horizon, and no feasibility evidence when it fails: the loop keeps flying the current plan
         and acts on the evidence of a first plan only (a five-node flight spent most of its time computing
-        evidence for failed cold replans, then on the widened probes of their searches, the largest subproblems)."""
-        return self._plan(req, refine=False, explain=False)
+        evidence for failed cold replans, then on the widened probes of their searches, the largest subproblems).
+        When none of its probes collects every node's data, the one least short is ``improved`` if it beats
+        ``previous`` (the plan the loop flies on) as a warm replan must (see :meth:`replan`)."""
+        return self._plan(req, refine=False, explain=False, previous=previous)
 
-    def _plan(self, req: PlanRequest, refine: bool, explain: bool) -> Plan:
+    def _plan(self, req: PlanRequest, refine: bool, explain: bool, previous: Plan | None = None) -> Plan:
         """A cold plan with the mission's uncertainty margin; where none exists with it, one without.
 
         The margin asks the node to clear the threshold k σ farther away; when that cannot be flown
@@ -535,16 +537,16 @@ class CfcScaPlanner:
         k = self.mission.planner.uncertainty_sigmas
         if k <= 0.0 or not _uncertain(req):
             self._sigmas = k
-            return self._plan_at(req, refine, explain=explain)
+            return self._plan_at(req, refine, explain=explain, previous=previous)
         t_start = time.perf_counter()
         self._sigmas = k
-        robust = self._plan_at(req, refine, explain=False)
+        robust = self._plan_at(req, refine, explain=False, previous=previous)
         if robust.usable:
             return robust
         log.info("%s: no plan with the %.3g σ uncertainty margin (%s); planning without", self.name, k, robust.detail)
         self._sigmas = 0.0
         try:
-            nominal = self._plan_at(req, refine, explain=explain)
+            nominal = self._plan_at(req, refine, explain=explain, previous=previous)
         finally:
             self._sigmas = k
         why = "without the uncertainty margin (none with it)"
@@ -555,8 +557,9 @@ class CfcScaPlanner:
             solve_time_s=time.perf_counter() - t_start,
         )
 
-    def _plan_at(self, req: PlanRequest, refine: bool, explain: bool) -> Plan:
-        """The cold plan at the current margin; ``explain``: a failure carries the feasibility evidence."""
+    def _plan_at(self, req: PlanRequest, refine: bool, explain: bool, previous: Plan | None = None) -> Plan:
+        """The cold plan at the current margin; ``explain``: a failure carries the feasibility evidence;
+        ``previous``: the plan flown on if this one fails (see :meth:`_improved`)."""
         t_start = time.perf_counter()
         cfg = self.coarse
         dt = self.mission.planner.slot_s
@@ -580,6 +583,9 @@ class CfcScaPlanner:
             galloped = self._gallop(req, cfg, path.position_m, base, n_hi, n_lo, stats)
             best, best_n, last = self._seeded_search(req, cfg, path.position_m, n_hi, n_lo, refine, stats, galloped)
         if best is None:
+            improved = self._improved(req, previous, stats, t_start, path.position_m, paper_slots, "cold")
+            if improved is not None:
+                return improved
             # evidence, when the mission cannot be done
             why = _evidence(req) if explain else []
             detail = "infeasible: " + "; ".join(why) if why else last.reason
@@ -662,7 +668,6 @@ class CfcScaPlanner:
         earlier = [(keep - 1, 1)] if keep > 1 and self._warm_count % SHORTEN_EVERY == 0 else []
         stats: dict = {"iterations": 0, "probes": []}
         att: _Attempt | None = None
-        closest: _Attempt | None = None  # the attempt within the limits that is least short of data
         path, k = previous.initial_path_m, previous.paper_slots
         for active, steps in [*earlier, (keep, 1), (keep + 1, 2), (longer, 3)]:  # (intervals, × warm_iterations)
             att = _counted(
@@ -673,22 +678,32 @@ class CfcScaPlanner:
             )
             if att.feasible:
                 return self._result(req, att, SolveStatus.FEASIBLE, t_start, stats, path, k, "warm")
-            if att.reason.startswith("data short") and (closest is None or att.shortfall_bits < closest.shortfall_bits):
-                closest = att
         assert att is not None
-        if closest is not None:
-            # the previous plan flown on, as the loop would if this replan failed, under the same predictions
-            before = _shortfall(req, self._counted_bits(req, fallback(previous, req, 0.0, "").trajectory))
-            if closest.shortfall_bits <= (1.0 - IMPROVEMENT) * before:
-                detail = (
-                    f"warm, {closest.reason}: {closest.shortfall_bits / 1e3:.1f} kbit short, "
-                    f"the previous plan {before / 1e3:.1f} kbit"
-                )
-                log.info("%s: warm replan improved (%s)", self.name, detail)
-                return self._result(req, closest, SolveStatus.IMPROVED, t_start, stats, path, k, detail)
+        improved = self._improved(req, previous, stats, t_start, path, k, "warm")
+        if improved is not None:
+            return improved
         log.info("%s: warm replan not verified (%s)", self.name, att.reason)
         detail = f"warm replan not verified: {att.reason}"
         return self._result(req, att, SolveStatus.FAILED, t_start, stats, path, k, detail)
+
+    def _improved(
+        self, req: PlanRequest, previous: Plan | None, stats: dict, t_start: float, path: np.ndarray, k: int, how: str
+    ) -> Plan | None:
+        """The search's attempt least short of data (``stats["closest"]``, within the limits) as an ``improved``
+        plan, when it misses :data:`IMPROVEMENT` less data than ``previous`` flown on from ``req.t0_s`` (what the
+        loop flies when a replan fails), both counted under ``req``'s predictions; else None."""
+        closest: _Attempt | None = stats.get("closest")
+        if closest is None or previous is None:
+            return None
+        before = _shortfall(req, self._counted_bits(req, fallback(previous, req, 0.0, "").trajectory))
+        if closest.shortfall_bits > (1.0 - IMPROVEMENT) * before:
+            return None
+        detail = (
+            f"{how}, {closest.reason}: {closest.shortfall_bits / 1e3:.1f} kbit short, "
+            f"the previous plan {before / 1e3:.1f} kbit"
+        )
+        log.info("%s: replan improved (%s)", self.name, detail)
+        return self._result(req, closest, SolveStatus.IMPROVED, t_start, stats, path, k, detail)
 
     def _warm(
         self, req: PlanRequest, previous: Plan, elapsed: float, active: int, iterations: int, robust: bool = True
@@ -713,9 +728,13 @@ class CfcScaPlanner:
 
 
 def _counted(stats: dict, cfg: ScaConfig, active: int, att: _Attempt) -> _Attempt:
-    """``att``, counted in the search's ``stats``: its iterations, and its probe (horizon in slots, grid, verified)."""
+    """``att``, counted in the search's ``stats``: its iterations, its probe (horizon in slots, grid, verified) and,
+    when it is within the limits but short of data, whether it is the least short so far (``stats["closest"]``)."""
     stats["iterations"] += att.iterations
     stats["probes"].append((active * cfg.interval_slots, cfg.interval_slots, att.feasible))
+    closest = stats.get("closest")
+    if att.reason.startswith("data short") and (closest is None or att.shortfall_bits < closest.shortfall_bits):
+        stats["closest"] = att
     return att
 
 
