@@ -59,10 +59,9 @@ SHORTEN_EVERY = 5
 #: could have reached (random-1-0042 over 300 s: "n4: at most 165.5 kbit"; feasible on the true motion), and the
 #: flight ended on it.
 FEASIBILITY_HORIZON_S = DEFAULT_MAX_DURATION_S
-#: A warm replan that is short of data is flown (``SolveStatus.IMPROVED``) when it misses at least this fraction
-#: less data than the previous plan flown on. Before, it failed, the old plan flew on further short, and the cold
-#: replan that followed took tens of seconds with five nodes; random-1-0076 collected nothing from a static node
-#: while 140 of its 140 replans were dropped.
+#: A replan in flight (warm, or cold) that is short of data is flown (``SolveStatus.IMPROVED``) when it misses at
+#: least this fraction less data than the plan it replaces, flown on. Before, it failed, and the old plan flew on,
+#: further short; random-1-0076 collected nothing from a static node while 140 of its 140 replans were dropped.
 IMPROVEMENT = 0.02
 #: The horizons a cold plan probes above the fastest path when that path is short of data, × its duration.
 GALLOP = (1.1, 1.25, 1.5, 2.0)
@@ -541,7 +540,7 @@ class CfcScaPlanner:
         t_start = time.perf_counter()
         self._sigmas = k
         robust = self._plan_at(req, refine, explain=False, previous=previous)
-        if robust.usable:
+        if robust.usable and robust.status is not SolveStatus.IMPROVED:
             return robust
         log.info("%s: no plan with the %.3g σ uncertainty margin (%s); planning without", self.name, k, robust.detail)
         self._sigmas = 0.0
@@ -549,6 +548,8 @@ class CfcScaPlanner:
             nominal = self._plan_at(req, refine, explain=explain, previous=previous)
         finally:
             self._sigmas = k
+        if robust.status is SolveStatus.IMPROVED and nominal.status in (SolveStatus.IMPROVED, SolveStatus.FAILED):
+            return robust  # short of data either way: the one that keeps the margin
         why = "without the uncertainty margin (none with it)"
         return replace(
             nominal,
