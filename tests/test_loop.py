@@ -7,6 +7,7 @@ the evaluator, with the simulator's autopilot and physics and real CasADi solves
 from __future__ import annotations
 
 import itertools
+import math
 import time
 
 import pytest
@@ -244,9 +245,11 @@ class Owing(Stuck):
     """A real planner whose warm replans come back ``improved`` (the previous plan re-sent, short of data) and whose
     cold replans fail, each keeping the plan it was given to beat."""
 
-    def __init__(self, inner: Planner) -> None:
+    def __init__(self, inner: Planner, improved: float = math.inf) -> None:
         super().__init__(inner)
         self.given: list[Plan | None] = []
+        self.improved = improved  # how many warm replans come back improved; the real ones after them
+        self.statuses: list[str] = []  # of every warm replan, in order
 
     def replan(self, req: PlanRequest, previous: Plan) -> Plan:
         from dataclasses import replace
@@ -254,7 +257,12 @@ class Owing(Stuck):
         from companion.planning.planners import fallback
         from companion.planning.sca import SolveStatus
 
-        return replace(fallback(previous, req, 0.0, "test"), status=SolveStatus.IMPROVED, detail="test: short")
+        if len(self.statuses) < self.improved:
+            plan = replace(fallback(previous, req, 0.0, "test"), status=SolveStatus.IMPROVED, detail="test: short")
+        else:
+            plan = self.inner.replan(req, previous)
+        self.statuses.append(plan.status.value)
+        return plan
 
     def plan_cold(self, req: PlanRequest, previous: Plan | None = None) -> Plan:
         self.given.append(previous)
@@ -289,6 +297,41 @@ def test_a_replan_short_of_data_is_flown_and_a_cold_one_still_tried(monkeypatch:
     assert len(colds) >= 3 and all(b - a >= retry_s for a, b in itertools.pairwise(colds))
     given = planners[0].given
     assert len(given) == len(colds) and all(p is not None and p.usable for p in given)
+
+
+def test_a_replan_complete_again_after_short_ones_is_followed_by_a_cold_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The short replans stretched the arrival, and warm replans keep it: the first complete warm replan after them
+    asks for a cold one, which searches the soonest arrival again; a complete one after a complete one does not."""
+    from functools import partial
+
+    from companion.flight import loop as flight_loop
+    from sim import evaluate
+
+    asked: list[RequestKind] = []
+    send = flight_loop.FlightLoop._send
+
+    def spy_send(self, kind, req, previous, now):
+        asked.append(kind)
+        return send(self, kind, req, previous, now)
+
+    monkeypatch.setattr(flight_loop.FlightLoop, "_send", spy_send)
+    # every cold replan fails here: without the retry wait, each warm replan that asks for one gets it at once
+    monkeypatch.setattr(evaluate, "LoopConfig", partial(flight_loop.LoopConfig, cold_retry_s=1e-6))
+    planners: list[Owing] = []
+
+    def wrap(inner: Planner) -> Owing:
+        planners.append(Owing(inner, improved=3))
+        return planners[-1]
+
+    mission = reference()
+    s = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC, wrap_planner=wrap).summary
+    statuses = planners[0].statuses
+    assert statuses[:3] == ["improved"] * 3 and statuses[3] == "feasible", statuses
+    after = [asked[i + 1] if i + 1 < len(asked) else None for i, k in enumerate(asked) if k is RequestKind.WARM]
+    assert after[:4] == [RequestKind.COLD] * 4  # three short, then the first complete one
+    if statuses[4] == "feasible":
+        assert after[4] is not RequestKind.COLD
+    assert s["replans_improved"] == 3
 
 
 def test_a_cold_replan_that_found_nothing_is_not_asked_for_again_at_once(monkeypatch: pytest.MonkeyPatch) -> None:
