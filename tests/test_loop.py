@@ -212,6 +212,21 @@ def test_the_first_plan_is_made_during_the_climb_and_flown_on_arrival(monkeypatc
     assert sum(1 for k, *_ in asked if k is RequestKind.FIRST) == 1
 
 
+def _requests(monkeypatch: pytest.MonkeyPatch) -> list[tuple[RequestKind, float]]:
+    """Every request the flight loop sends from now on, (kind, loop time s), in order."""
+    from companion.flight import loop as flight_loop
+
+    asked: list[tuple[RequestKind, float]] = []
+    send = flight_loop.FlightLoop._send
+
+    def spy_send(self, kind, req, previous, now):
+        asked.append((kind, now))
+        return send(self, kind, req, previous, now)
+
+    monkeypatch.setattr(flight_loop.FlightLoop, "_send", spy_send)
+    return asked
+
+
 class Stuck:
     """A real planner whose replans, warm and cold, all come back failed after the first plan."""
 
@@ -274,14 +289,7 @@ def test_a_replan_short_of_data_is_flown_and_a_cold_one_still_tried(monkeypatch:
     cold_retry_s of one that failed), given the plan it must beat."""
     from companion.flight import loop as flight_loop
 
-    asked: list[tuple[RequestKind, float]] = []
-    send = flight_loop.FlightLoop._send
-
-    def spy_send(self, kind, req, previous, now):
-        asked.append((kind, now))
-        return send(self, kind, req, previous, now)
-
-    monkeypatch.setattr(flight_loop.FlightLoop, "_send", spy_send)
+    asked = _requests(monkeypatch)
     planners: list[Owing] = []
 
     def wrap(inner: Planner) -> Owing:
@@ -307,14 +315,7 @@ def test_a_replan_complete_again_after_short_ones_is_followed_by_a_cold_one(monk
     from companion.flight import loop as flight_loop
     from sim import evaluate
 
-    asked: list[RequestKind] = []
-    send = flight_loop.FlightLoop._send
-
-    def spy_send(self, kind, req, previous, now):
-        asked.append(kind)
-        return send(self, kind, req, previous, now)
-
-    monkeypatch.setattr(flight_loop.FlightLoop, "_send", spy_send)
+    requests = _requests(monkeypatch)
     # every cold replan fails here: without the retry wait, each warm replan that asks for one gets it at once
     monkeypatch.setattr(evaluate, "LoopConfig", partial(flight_loop.LoopConfig, cold_retry_s=1e-6))
     planners: list[Owing] = []
@@ -327,6 +328,7 @@ def test_a_replan_complete_again_after_short_ones_is_followed_by_a_cold_one(monk
     s = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC, wrap_planner=wrap).summary
     statuses = planners[0].statuses
     assert statuses[:3] == ["improved"] * 3 and statuses[3] == "feasible", statuses
+    asked = [k for k, _ in requests]
     after = [asked[i + 1] if i + 1 < len(asked) else None for i, k in enumerate(asked) if k is RequestKind.WARM]
     assert after[:4] == [RequestKind.COLD] * 4  # three short, then the first complete one
     if statuses[4] == "feasible":
@@ -339,14 +341,7 @@ def test_a_cold_replan_that_found_nothing_is_not_asked_for_again_at_once(monkeyp
     (the current plan flies on meanwhile, and the warm replans go on at their period)."""
     from companion.flight import loop as flight_loop
 
-    asked: list[tuple[RequestKind, float]] = []
-    send = flight_loop.FlightLoop._send
-
-    def spy_send(self, kind, req, previous, now):
-        asked.append((kind, now))
-        return send(self, kind, req, previous, now)
-
-    monkeypatch.setattr(flight_loop.FlightLoop, "_send", spy_send)
+    asked = _requests(monkeypatch)
     mission = reference()
     s = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC, wrap_planner=Stuck).summary
     colds = [t for k, t in asked if k is RequestKind.COLD]
