@@ -13,7 +13,7 @@ from conftest import MISSIONS, mission_dict
 
 from companion.model.mission import Mission
 from companion.planning.kinematic import kinematic_limit
-from companion.planning.planners import IMPROVEMENT, PLANNERS, Planner, fallback, make_planner
+from companion.planning.planners import IMPROVEMENT, PLANNERS, Planner, cold_replan, fallback, make_planner
 from companion.planning.sca import SolveStatus
 from companion.planning.scene import PlanRequest
 
@@ -56,7 +56,7 @@ def test_protocol_replan_continues_from_the_given_state(planned: tuple) -> None:
     new = planner.replan(warm_req, plan)
     if not new.usable:  # a warm start may fail to verify: the flight loop then plans cold, as here
         assert new.status is SolveStatus.FAILED and "warm" in new.detail
-        new = getattr(planner, "plan_cold", planner.plan)(warm_req)
+        new = cold_replan(planner, warm_req)
     assert new.usable, new.detail
     np.testing.assert_allclose(new.trajectory.position_m[0], state.position_m, atol=1e-9)
     np.testing.assert_allclose(new.trajectory.velocity_m_s[0], state.velocity_m_s, atol=1e-9)
@@ -257,13 +257,13 @@ def test_a_replan_short_of_data_is_flown_when_it_misses_less_than_the_plan_it_re
     # a cold replan with no more time than the plan it replaces has left cannot collect it either: its probe
     # least short of data is flown when it beats that plan; given the time, it collects everything
     left_s = plan.trajectory.duration_s - t + 3.0
-    cold = planner.plan_cold(replace(warm, max_duration_s=left_s), plan)  # type: ignore[attr-defined]
+    cold = cold_replan(planner, replace(warm, max_duration_s=left_s), plan)
     assert cold.status is SolveStatus.IMPROVED, cold.detail
     assert 0.0 < missing(cold) <= (1.0 - IMPROVEMENT) * missing(kept)
     assert cold.trajectory.duration_s <= left_s + 1e-9
     bad = [v for v in violations(truth, cold.to_json(reference)) if "start" not in v]
     assert [v for v in bad if not v.startswith("node")] == []
-    assert planner.plan_cold(replace(warm, max_duration_s=left_s)).status is SolveStatus.FAILED  # type: ignore
-    whole = planner.plan_cold(warm, plan)  # type: ignore[attr-defined]
+    assert cold_replan(planner, replace(warm, max_duration_s=left_s)).status is SolveStatus.FAILED
+    whole = cold_replan(planner, warm, plan)
     assert whole.status in (SolveStatus.OPTIMAL, SolveStatus.FEASIBLE), whole.detail
     assert missing(whole) <= 1e-6 * owed[0]

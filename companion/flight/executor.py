@@ -26,7 +26,7 @@ from typing import Protocol
 
 from companion.flight import plancache
 from companion.planning.plan import Plan
-from companion.planning.planners import Planner
+from companion.planning.planners import Planner, cold_replan
 from companion.planning.scene import PlanRequest
 
 log = logging.getLogger(__name__)
@@ -102,8 +102,7 @@ def _solve(planner: Planner, kind: RequestKind, req: PlanRequest, previous: Plan
             assert previous is not None
             plan = planner.replan(req, previous)
         elif kind is RequestKind.COLD:
-            # the plan flown on if this one fails: a cold replan less short of data than it is flown instead
-            plan = planner.plan_cold(req, previous) if hasattr(planner, "plan_cold") else planner.plan(req)
+            plan = cold_replan(planner, req, previous)
         else:
             plan = planner.plan(req)
         if kind is RequestKind.FIRST and plan.usable and hasattr(planner, "prepare_replans"):

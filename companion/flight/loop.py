@@ -263,7 +263,6 @@ class FlightLoop:
         self._pending_first = False
         self._next_first = -math.inf
         self._next_cold = -math.inf  # no cold replan before (after one that failed)
-        self._short = False  # the last plan adopted is short of data (SolveStatus.IMPROVED)
         self._early: tuple[PlanRequest, Plan] | None = None  # a first plan made during the climb, until FLY
         self._climb_request: PlanRequest | None = None  # the first plan's request, when asked for during the climb
         self._climb_since: float | None = None  # since when the vehicle has climbed at MIN_CLIMB_M_S or more
@@ -449,12 +448,12 @@ class FlightLoop:
             self._early = (req, plan)
             self.sink("event", text=f"first plan ready during {self.phase.value}: {plan.trajectory.duration_s:.1f} s")
             return
-        adopted = self.stats.replans_adopted
+        last = self._plan_at(math.inf)  # the last plan adopted (None after a recovery)
+        was_short = last is not None and last.status is SolveStatus.IMPROVED
         self._adopt(kind, req, plan, now, early=kind is RequestKind.FIRST and req is self._climb_request)
-        if self.stats.replans_adopted == adopted:
-            return  # re-anchored: its warm start is on its way
-        was_short, self._short = self._short, plan.status is SolveStatus.IMPROVED
-        if kind is RequestKind.WARM and (self._short or was_short) and now >= self._next_cold:
+        adopted = self._plan_at(math.inf) is plan  # a warm plan is adopted as it is, or re-anchored
+        short = plan.status is SolveStatus.IMPROVED
+        if kind is RequestKind.WARM and adopted and (short or was_short) and now >= self._next_cold:
             # still short of data: a cold plan may reach what the warm one cannot (as after a failure); complete
             # again: the warm replans keep the arrival the short ones stretched, a cold plan searches the soonest
             self._submit(RequestKind.COLD, now, None)

@@ -19,6 +19,7 @@ from typing import Any
 
 from companion.model.faults import ERROR_SOLVES, FaultKind, FaultSpec
 from companion.planning.plan import Plan
+from companion.planning.planners import cold_replan
 from companion.planning.scene import PlanRequest
 
 log = logging.getLogger(__name__)
@@ -86,7 +87,7 @@ class FaultyPlanner:
 
     def plan_cold(self, req: PlanRequest, previous: Plan | None = None) -> Plan:
         self._before_solve()
-        return self.inner.plan_cold(req, previous) if hasattr(self.inner, "plan_cold") else self.inner.plan(req)
+        return cold_replan(self.inner, req, previous)
 
     def replan(self, req: PlanRequest, previous: Plan) -> Plan:
         self._before_solve()

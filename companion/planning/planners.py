@@ -817,6 +817,12 @@ def warp(path_m: np.ndarray, dt_s: float, duration_s: float, speed_m_s: float) -
     return t * duration_s / t[-1], path_m
 
 
+def cold_replan(planner: Planner, req: PlanRequest, previous: Plan | None = None) -> Plan:
+    """A cold replan in flight from any planner: its ``plan_cold`` where it has one, given ``previous`` (the plan
+    it would replace: one short of data can still beat it), else its ``plan``."""
+    return planner.plan_cold(req, previous) if hasattr(planner, "plan_cold") else planner.plan(req)
+
+
 def fallback(previous: Plan, req: PlanRequest, solve_time_s: float, why: str) -> Plan:
     """The previous plan from ``req.t0_s`` on, flagged ``fallback``."""
     elapsed = req.t0_s - previous.t0_s
