@@ -3,6 +3,7 @@ by the independent code in ``checks.py`` (not the optimizer's constraints)."""
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import replace
 
@@ -122,6 +123,23 @@ def test_impossible_mission_fails_and_is_not_usable(reference: Mission) -> None:
     plan = make_planner("cfc-sca-fast", mission).plan(PlanRequest.initial(mission, oracle=True))
     assert plan.status is SolveStatus.FAILED and not plan.usable
     assert plan.detail
+
+
+def test_the_sca_reference_and_guess_are_held_in_the_geofence_and_altitude_band(reference: Mission) -> None:
+    """A corridor path follows a node's prediction, which may leave the geofence (random-1-0076's n5 did, by
+    160 m): the subproblem's reference and its state guess are held inside the box it constrains the path to."""
+    planner = make_planner("cfc-sca-fast", reference)
+    (x0, y0), (x1, y1) = reference.uav.geofence_m
+    u = reference.uav
+    corners = np.array([[0.0, 0.0, 60.0], [x1 + 300.0, 0.0, 60.0], [x1 + 300.0, y0 - 200.0, 5.0], [0.0, 0.0, 400.0]])
+    path = np.vstack([np.linspace(a, b, 200, endpoint=False) for a, b in itertools.pairwise(corners)])
+    prob = planner.problem(planner.coarse, 20)
+    ref, states = planner._reference(prob, 20, path)
+    for pts in (ref, states[:, :3]):
+        assert np.all(pts[:, 0] >= x0) and np.all(pts[:, 0] <= x1)
+        assert np.all(pts[:, 1] >= y0) and np.all(pts[:, 1] <= y1)
+        assert np.all(pts[:, 2] >= u.min_alt_m) and np.all(pts[:, 2] <= u.max_alt_m)
+    assert np.isclose(ref[:, 0].max(), x1)  # held at the fence, not dropped: the path's shape stays inside
 
 
 def test_a_cold_plan_searches_no_horizon_longer_than_the_time_left(reference: Mission) -> None:

@@ -198,7 +198,8 @@ class CfcScaPlanner:
 
         The path (K+1, 3) on the slot grid is re-timed to ``active`` intervals by
         :func:`warp` (slow stretches shortened first, so the guess stays within
-        the speed limit where it can); padding points sit at the end.
+        the speed limit where it can) and held in the subproblem's box (geofence
+        and altitude band); padding points sit at the end.
         """
         dt = self.mission.planner.slot_s
         end = np.asarray(self.mission.uav.end_m, dtype=float)
@@ -210,9 +211,12 @@ class CfcScaPlanner:
             pts[t > horizon + 1e-9] = end
             return pts
 
-        ref = at(prob.point_times_s())
+        # held in the geofence and the altitude band: a corridor path follows a node's prediction, which can
+        # leave the geofence (random-1-0076's n5, a random walk, did by 160 m), and a guess that far outside the
+        # subproblem's box cost fatrop and IPOPT their iteration limits on its first solve
+        ref = np.clip(at(prob.point_times_s()), prob.box_lo_m, prob.box_hi_m)
         tb = np.arange(prob.n + 1) * prob.h_s
-        pos = at(tb)
+        pos = np.clip(at(tb), prob.box_lo_m, prob.box_hi_m)
         vel = np.gradient(pos, prob.h_s, axis=0)
         vel[tb >= horizon] = 0.0
         vel[0] = 0.0

@@ -254,6 +254,7 @@ class ConvexSubproblem:
         (x0, y0), (x1, y1) = u.geofence_m
         zlo, zhi = u.min_alt_m + cfg.altitude_margin_m, u.max_alt_m - cfg.altitude_margin_m
         box_lo, box_hi = [x0, y0, zlo], [x1, y1, zhi]
+        self.box_lo_m, self.box_hi_m = np.array(box_lo), np.array(box_hi)  # what the positions are held in
         tau = 0.5 * self.h_s
         h = self.h_s
         g: list[ca.SX] = []
