@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from companion.flight import plancache
+from companion.flight.loop import at_end
 from companion.model.kinematics import Trajectory
 from companion.model.mission import Mission
 from companion.planning.plan import Plan, expected_bits
@@ -59,9 +60,16 @@ def run(mission: Mission, planner_name: str = "cfc-sca-fast", max_replans: int =
     current = plan
     remaining = req.remaining_bits.copy()
     t_now = 0.0
+    end_m = np.asarray(mission.uav.end_m, dtype=float)
     while current.usable and len(warm_s) < max_replans:
         t_next = t_now + period
         if current.mission_time_s - t_next < 2.0 * period:
+            break
+        here = current.trajectory.sample(t_now - current.t0_s)
+        if remaining.max() <= 0.0 and at_end(here.position_m, here.velocity_m_s, end_m):
+            # arrived, as the flight loop ends the mission: a dwa plan from here still docks over 3 s, so without
+            # this its loop ran to max_replans, and 132 of its 200 replans on the reference mission were docks
+            # at the end (their p50 was 0.9 ms)
             break
         flown = segment(current, t_now, t_next)
         seg_req = replace(req, start=flown.state(0), t0_s=t_now, remaining_bits=remaining)

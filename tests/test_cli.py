@@ -88,6 +88,16 @@ def test_bench_reports_cold_and_warm() -> None:
     assert sum(result["warm_status"].values()) == 3
 
 
+def test_the_bench_replans_until_the_vehicle_is_at_the_end_not_after() -> None:
+    """dwa's plans dock over 3 s from wherever they start, so a plan from the end point still has time left:
+    the bench's replans stop at arrival, as the flight loop's mission does (they ran on to max_replans)."""
+    result = bench.run(Mission.from_file(MISSIONS / "reference.toml"), "dwa", max_replans=200)
+    assert result["status"] == "feasible"
+    assert 0 < result["warm_replans"] < 200
+    # the last plan flown ends where the first did, give or take the replans' changes: no replans after the end
+    assert result["final_mission_time_s"] <= result["mission_time_s"] + 10.0
+
+
 def test_bad_fault_key_or_journal_is_one_line(tmp_path: Path) -> None:
     mission = str(MISSIONS / "reference.toml")
     r = corridor("sitl", mission, "--out", str(tmp_path / "a"), "--fault", "mavlink-outage@soon")

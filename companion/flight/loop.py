@@ -216,6 +216,15 @@ class Resume:
     mission_start_s: float | None  # None: killed before its first plan
 
 
+def at_end(position_m: np.ndarray, velocity_m_s: np.ndarray, end_m: np.ndarray) -> bool:
+    """Whether a vehicle at ``position_m`` (3,) ENU m moving at ``velocity_m_s`` (3,) has arrived at ``end_m``:
+    within 2 m of it, slower than 0.5 m/s and not moving away. An autopilot overshooting the end point (PX4 SIH
+    crossed the 2 m circle outward at 0.48 m/s, stopped 2.05 m off) is not there yet."""
+    off_m = np.asarray(position_m, dtype=float) - np.asarray(end_m, dtype=float)
+    velocity = np.asarray(velocity_m_s, dtype=float)
+    return bool(np.linalg.norm(off_m) <= 2.0 and np.linalg.norm(velocity) < 0.5 and float(off_m @ velocity) <= 0.0)
+
+
 def _within(vector: np.ndarray, limit: float) -> np.ndarray:
     """``vector`` scaled down to Euclidean norm ``limit`` if it is longer."""
     norm = float(np.linalg.norm(vector))
@@ -621,14 +630,7 @@ class FlightLoop:
         t = self.link.telemetry
         if t.position_m is None or t.velocity_m_s is None or self.ingest.remaining_bits().max() > 0.0:
             return False
-        off_m = t.position_m - np.asarray(self.mission.uav.end_m)
-        # within 2 m of end_m, slower than 0.5 m/s and not moving away: an autopilot overshooting the end point
-        # (PX4 SIH crossed the 2 m circle outward at 0.48 m/s, stopped 2.05 m off) is not there yet
-        return bool(
-            np.linalg.norm(off_m) <= 2.0
-            and np.linalg.norm(t.velocity_m_s) < 0.5
-            and float(off_m @ t.velocity_m_s) <= 0.0
-        )
+        return at_end(t.position_m, t.velocity_m_s, np.asarray(self.mission.uav.end_m))
 
     def _step_phase(self, now: float) -> None:
         self._want_stream = False  # until a phase below streams
