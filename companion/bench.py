@@ -65,14 +65,14 @@ def run(mission: Mission, planner_name: str = "cfc-sca-fast", max_replans: int =
         t_next = t_now + period
         if current.mission_time_s - t_next < 2.0 * period:
             break
-        here = current.trajectory.sample(t_now - current.t0_s)
+        flown = segment(current, t_now, t_next)
+        here = flown.state(0)
         if remaining.max() <= 0.0 and at_end(here.position_m, here.velocity_m_s, end_m):
             # arrived, as the flight loop ends the mission: a dwa plan from here still docks over 3 s, so without
             # this its loop ran to max_replans, and 132 of its 200 replans on the reference mission were docks
             # at the end (their p50 was 0.9 ms)
             break
-        flown = segment(current, t_now, t_next)
-        seg_req = replace(req, start=flown.state(0), t0_s=t_now, remaining_bits=remaining)
+        seg_req = replace(req, start=here, t0_s=t_now, remaining_bits=remaining)
         remaining = np.maximum(remaining - expected_bits(seg_req, flown), 0.0)
         state = current.trajectory.sample(t_next - current.t0_s)
         t_now = t_next

@@ -126,8 +126,8 @@ def test_impossible_mission_fails_and_is_not_usable(reference: Mission) -> None:
 
 
 def test_the_sca_reference_and_guess_are_held_in_the_geofence_and_altitude_band(reference: Mission) -> None:
-    """A corridor path follows a node's prediction, which may leave the geofence (random-1-0076's n5 did, by
-    160 m): the subproblem's reference and its state guess are held inside the box it constrains the path to."""
+    """A corridor path follows a node's prediction, which may leave the geofence (random-1-0076's path followed n5
+    out by up to 282 m): the subproblem's reference and its state guess are held inside the box it constrains."""
     planner = make_planner("cfc-sca-fast", reference)
     (x0, y0), (x1, y1) = reference.uav.geofence_m
     u = reference.uav

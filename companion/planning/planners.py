@@ -209,14 +209,14 @@ class CfcScaPlanner:
         def at(t: np.ndarray) -> np.ndarray:
             pts = np.stack([np.interp(t, t_new, pos_new[:, i]) for i in range(3)], axis=1)
             pts[t > horizon + 1e-9] = end
-            return pts
+            # held in the geofence and the altitude band: a corridor path follows a node's prediction, which can
+            # leave the geofence (random-1-0076's followed n5, a random walk, out by up to 282 m), and a guess
+            # that far outside the subproblem's box cost fatrop and IPOPT their iteration limits on its first solve
+            return np.clip(pts, prob.box_lo_m, prob.box_hi_m)
 
-        # held in the geofence and the altitude band: a corridor path follows a node's prediction, which can
-        # leave the geofence (random-1-0076's n5, a random walk, did by 160 m), and a guess that far outside the
-        # subproblem's box cost fatrop and IPOPT their iteration limits on its first solve
-        ref = np.clip(at(prob.point_times_s()), prob.box_lo_m, prob.box_hi_m)
+        ref = at(prob.point_times_s())
         tb = np.arange(prob.n + 1) * prob.h_s
-        pos = np.clip(at(tb), prob.box_lo_m, prob.box_hi_m)
+        pos = at(tb)
         vel = np.gradient(pos, prob.h_s, axis=0)
         vel[tb >= horizon] = 0.0
         vel[0] = 0.0
