@@ -91,7 +91,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     mission = _mission(args.mission, args.node_power_mw)
     if args.planner is None:  # every figure of the speed table (flies the evaluator: imported here only)
-        from sim import speed
+        from sim.evaluation import speed
 
         figures = speed.figures(mission, lambda what: print(f"bench: {what}", file=sys.stderr, flush=True))
         print(json.dumps(figures, indent=1))
@@ -149,7 +149,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_world(args: argparse.Namespace) -> int:
-    from sim.external import ExternalWorld  # the world is imported only by this subcommand
+    from sim.world.external import ExternalWorld  # the world is imported only by this subcommand
 
     mission = _mission(args.mission, args.node_power_mw)
     world = ExternalWorld(
@@ -259,7 +259,7 @@ def cmd_sitl(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from sim import report  # the evaluator flies the simulator in-process: imported by this subcommand only
+    from sim.evaluation import report  # the evaluator flies the simulator in-process: imported by this subcommand only
 
     _mission(args.mission)
     powers = [float(x) for x in args.node_power_mw.split(",")] if args.node_power_mw else None
@@ -272,7 +272,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     command = "corridor " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["eval"] else "corridor eval"
     docs = Path(args.docs) if args.docs else None
     from companion.flight.executor import Latency
-    from sim.pool import default_workers
+    from sim.evaluation.pool import default_workers
 
     workers = default_workers() if args.workers is None else args.workers
     return report.run(
@@ -311,7 +311,7 @@ def cmd_preflight(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     from companion import sitl
-    from sim import recorded  # the figures are the evaluator's: imported by this subcommand only
+    from sim.evaluation import recorded  # the figures are the evaluator's: imported by this subcommand only
 
     out = Path(args.out)
     try:
@@ -326,8 +326,8 @@ def cmd_report(args: argparse.Namespace) -> int:
 def cmd_campaign(args: argparse.Namespace) -> int:
     from companion.flight.executor import Latency
     from companion.planning.planners import PLANNERS, PlannerError
-    from sim import campaign  # flies the simulator in-process: imported by this subcommand only
-    from sim.pool import default_workers
+    from sim.campaigns import campaign  # flies the simulator in-process: imported by this subcommand only
+    from sim.evaluation.pool import default_workers
 
     planners = [p.strip() for p in args.planners.split(",") if p.strip()]
     unknown = [p for p in planners if p not in PLANNERS]
@@ -377,8 +377,8 @@ def _predictions(text: str) -> tuple:
 def cmd_perception(args: argparse.Namespace) -> int:
     from companion.flight.executor import Latency
     from companion.planning.planners import PLANNERS, PlannerError
-    from sim import perception  # flies the simulator in-process: imported by this subcommand only
-    from sim.pool import default_workers
+    from sim.campaigns import perception  # flies the simulator in-process: imported by this subcommand only
+    from sim.evaluation.pool import default_workers
 
     if args.planner not in PLANNERS:
         raise PlannerError(f"unknown planner {args.planner!r} (expected one of {', '.join(PLANNERS)})")
@@ -612,8 +612,8 @@ def build_parser() -> argparse.ArgumentParser:
     csub = cp.add_subparsers(dest="campaign", required=True)
     cr = csub.add_parser(
         "random",
-        help="Monte Carlo over missions drawn from sim/montecarlo.py's distribution, screened for feasibility, "
-        "flown in parallel; interrupt and run again to resume",
+        help="Monte Carlo over missions drawn from sim/campaigns/montecarlo.py's distribution, "
+        "screened for feasibility, flown in parallel; interrupt and run again to resume",
     )
     cr.add_argument("--missions", type=_positive_int, required=True, help="how many missions to draw")
     cr.add_argument("--seed", type=int, default=0, help="the campaign's seed (mission k: SeedSequence([seed, k]))")

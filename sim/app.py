@@ -17,9 +17,9 @@ from pathlib import Path
 from companion.model import bus
 from companion.model.mission import Mission
 from companion.model.signing import SigningKey
-from sim.autopilot import Autopilot
-from sim.feed import VehicleSample, WorldFeed, follow_companion, open_recorder, zenoh_publish
-from sim.mavlink_server import Link, MavlinkServer
+from sim.px4.autopilot import Autopilot
+from sim.px4.mavlink_server import Link, MavlinkServer
+from sim.world.feed import VehicleSample, WorldFeed, follow_companion, open_recorder, zenoh_publish
 
 log = logging.getLogger(__name__)
 

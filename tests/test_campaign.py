@@ -12,9 +12,9 @@ import pytest
 from conftest import MISSIONS
 
 from companion.model.mission import Mission, MotionKind, Prediction
-from sim import campaign, montecarlo
+from sim.campaigns import campaign, montecarlo
+from sim.campaigns.screen import screen
 from sim.missionfile import dumps
-from sim.screen import screen
 
 
 def test_wilson_known_answers() -> None:
@@ -153,7 +153,7 @@ def test_a_small_campaign_and_its_aggregate(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_a_small_perception_sweep_and_its_cells(tmp_path: Path) -> None:
-    from sim import perception
+    from sim.campaigns import perception
 
     out = tmp_path / "sweep"
     results = perception.run(
@@ -189,7 +189,7 @@ def test_a_small_perception_sweep_and_its_cells(tmp_path: Path) -> None:
 
 
 def test_every_variant_is_a_mission_file_with_its_sensing_tracker_and_margin(tmp_path: Path) -> None:
-    from sim import perception
+    from sim.campaigns import perception
 
     found = perception.variants(
         [MISSIONS / "reference.toml"], tmp_path, (2.0, 20.0), (0.5,), (1.0,), (Prediction.IMM,), (0.0, 2.0)
@@ -205,7 +205,7 @@ def test_every_variant_is_a_mission_file_with_its_sensing_tracker_and_margin(tmp
 
 
 def test_the_tracker_comparison_is_computed_from_paired_rows() -> None:
-    from sim.perception import _comparison
+    from sim.campaigns.perception import _comparison
 
     def row(pred: str, seed: int, t: float | None, sigma: float = 20.0) -> dict:
         return {

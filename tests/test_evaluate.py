@@ -10,8 +10,8 @@ from conftest import MISSIONS
 
 from companion.flight.executor import Latency
 from companion.model.mission import Mission
-from sim.evaluate import TIMING_FIELDS, fly
-from sim.report import evaluate, figures, results_json, table
+from sim.evaluation.evaluate import TIMING_FIELDS, fly
+from sim.evaluation.report import evaluate, figures, results_json, table
 
 pytestmark = pytest.mark.slow
 
@@ -42,7 +42,7 @@ def test_same_seed_same_results_serial_in_processes_and_on_dask_and_seeds_differ
 
 def test_an_unreachable_scheduler_is_a_clear_error() -> None:
     pytest.importorskip("distributed")
-    from sim.pool import Flight, PoolError, run_flights
+    from sim.evaluation.pool import Flight, PoolError, run_flights
 
     mission = Mission.from_file(MISSIONS / "reference.toml")
     with pytest.raises(PoolError, match=r"127\.0\.0\.1:9"):

@@ -15,7 +15,7 @@ from companion.model.mission import Mission
 from companion.planning.feasibility import node_bounds
 from companion.planning.planners import make_planner
 from companion.planning.scene import PlanRequest
-from sim.evaluate import fly
+from sim.evaluation.evaluate import fly
 
 pytestmark = pytest.mark.slow
 

@@ -18,8 +18,8 @@ from companion.model.mission import Mission
 from companion.planning.plan import Plan
 from companion.planning.planners import Planner, make_planner
 from companion.planning.scene import PlanRequest
-from sim.evaluate import fly
-from sim.vehicle import VehicleParams
+from sim.evaluation.evaluate import fly
+from sim.px4.vehicle import VehicleParams
 
 pytestmark = pytest.mark.slow
 
@@ -313,7 +313,7 @@ def test_a_replan_complete_again_after_short_ones_is_followed_by_a_cold_one(monk
     from functools import partial
 
     from companion.flight import loop as flight_loop
-    from sim import evaluate
+    from sim.evaluation import evaluate
 
     requests = _requests(monkeypatch)
     # every cold replan fails here: without the retry wait, each warm replan that asks for one gets it at once

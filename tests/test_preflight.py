@@ -185,7 +185,7 @@ def test_preflight_against_px4_sitl(tmp_path: Path) -> None:
 
 def test_the_simulator_acts_on_the_fence_parameters_preflight_reads() -> None:
     """The built-in simulator's GF_MAX_HOR_DIST (PX4's meaning): beyond it from home, GF_ACTION (5: land)."""
-    from sim.autopilot import Autopilot, Mode
+    from sim.px4.autopilot import Autopilot, Mode
 
     ap = Autopilot(Mission.from_file(REFERENCE))
     assert ap.set_param("GF_MAX_HOR_DIST", 40.0) and ap.set_param("GF_ACTION", 5.0)

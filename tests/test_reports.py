@@ -1,7 +1,7 @@
 """Every comparison in a results report is checked against the table it sits under.
 
 The checks here re-derive each verdict from the report's own table with their
-own code (not ``sim.claims``), so a fixed or wrong verdict fails.
+own code (not ``sim.evaluation.claims``), so a fixed or wrong verdict fails.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from conftest import MISSIONS
 
 from companion.flight.executor import Latency
 from companion.model.mission import Mission
-from sim.report import evaluate, write_docs
+from sim.evaluation.report import evaluate, write_docs
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 ROUNDING_S = 0.051  # the table prints times to 0.1 s

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from sim.speed import TARGETS, score
+from sim.evaluation.speed import TARGETS, score
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from companion.model.kinematics import rest_to_rest_time_s, trapezoid_distance_m
-from sim.vehicle import (
+from sim.px4.vehicle import (
     GRAVITY_M_S2,
     ControllerState,
     Limits,

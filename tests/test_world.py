@@ -10,8 +10,8 @@ from checks import expected_rate_bps
 from conftest import MISSIONS, mission_dict
 
 from companion.model.mission import Mission, Motion, Sensing
-from sim.world import RadioEmulator, World
-from sim.world import Sensing as SensingModel
+from sim.world.world import RadioEmulator, World
+from sim.world.world import Sensing as SensingModel
 
 
 def static_reference(data_bits: float = 1e12) -> Mission:

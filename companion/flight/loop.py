@@ -2,7 +2,7 @@
 
 One clock-agnostic loop serves the companion and the evaluator. :meth:`FlightLoop.tick`
 advances it to a time given by its driver: the companion's :meth:`FlightLoop.run`
-calls it on the wall clock every few milliseconds; the evaluator (``sim.evaluate``)
+calls it on the wall clock every few milliseconds; the evaluator (``sim.evaluation.evaluate``)
 calls it on a virtual clock between steps of the simulated vehicle. What the loop
 talks to is passed in: a :class:`Vehicle` (the MAVLink link, or the evaluator's
 in-process autopilot), an ingest with its inbox, and a

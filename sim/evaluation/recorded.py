@@ -249,8 +249,8 @@ def rebuild(rec: Recorded) -> tuple[Mission, dict[str, Any], dict[str, np.ndarra
 
 def report(run: Path, out: Path) -> dict[str, Any]:
     """Write ``out/summary.json`` and the flight's figures from the recordings in ``run``; returns the summary."""
-    from sim.evaluate import Run
-    from sim.report import figures
+    from sim.evaluation.evaluate import Run
+    from sim.evaluation.report import figures
 
     mission, summary, series = rebuild(read(rrd_files(run)))
     out.mkdir(parents=True, exist_ok=True)

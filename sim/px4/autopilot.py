@@ -1,6 +1,6 @@
 """A PX4-flavoured autopilot state machine around the vehicle model.
 
-No I/O and no clock: the MAVLink adapter (:mod:`sim.mavlink_server`) calls the
+No I/O and no clock: the MAVLink adapter (:mod:`sim.px4.mavlink_server`) calls the
 command methods, feeds offboard setpoints with their arrival time, and calls
 :meth:`Autopilot.tick` with the simulation time. Results use MAVLink's
 MAV_RESULT values; messages for the operator are queued in ``statustexts``.
@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion.model.mission import Mission
-from sim.auto import (
+from sim.px4.auto import (
     DO_CHANGE_SPEED,
     NAV_LAND,
     NAV_RETURN_TO_LAUNCH,
@@ -24,7 +24,7 @@ from sim.auto import (
     Geofence,
     MissionItem,
 )
-from sim.vehicle import (
+from sim.px4.vehicle import (
     ControllerState,
     Limits,
     Setpoint,

@@ -1,6 +1,6 @@
 """The autopilot on MAVLink 2, as PX4 presents itself to MAVSDK, pymavlink and GCSs.
 
-System 1, component 1. Translates messages into :class:`sim.autopilot.Autopilot`
+System 1, component 1. Translates messages into :class:`sim.px4.autopilot.Autopilot`
 calls (NED ↔ ENU through :mod:`companion.model.frames` only), acks every command to
 its sender, and streams telemetry at PX4-like rates. Bad input is counted,
 logged at a bounded rate and dropped; it never raises out of :meth:`handle`.
@@ -23,9 +23,9 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from companion.model import frames, signing
 from companion.model.signing import SigningKey
-from sim.autopilot import Autopilot, Mode, Result, Severity
-from sim.mission_protocol import MissionProtocol
-from sim.vehicle import Setpoint
+from sim.px4.autopilot import Autopilot, Mode, Result, Severity
+from sim.px4.mission_protocol import MissionProtocol
+from sim.px4.vehicle import Setpoint
 
 log = logging.getLogger(__name__)
 

@@ -2,7 +2,7 @@
 
 The planner figures come from :func:`companion.bench.run` (the companion's
 planner on its warm loop); the evaluator's speed from a flight of
-:func:`sim.evaluate.fly`, the one flight loop on the virtual clock; the build
+:func:`sim.evaluation.evaluate.fly`, the one flight loop on the virtual clock; the build
 on a second start from a build after this process forgot what it had built and
 computed (what is left is the disk cache, as for a new process).
 """
@@ -20,7 +20,7 @@ from companion.flight import plancache
 from companion.model.mission import Mission
 from companion.planning.planners import make_planner
 from companion.planning.scene import PlanRequest
-from sim.evaluate import fly
+from sim.evaluation.evaluate import fly
 
 #: The speed issue's table: figure → (the number before the speed work, the target, whether larger is better).
 TARGETS: dict[str, tuple[float, float, bool]] = {

@@ -4,7 +4,7 @@ Upload: MISSION_COUNT → the autopilot requests each item with MISSION_REQUEST_
 → MISSION_ITEM_INT → … → MISSION_ACK. Download: MISSION_REQUEST_LIST →
 MISSION_COUNT → the client requests items → MISSION_ITEM_INT. A mission upload
 replaces the autopilot's mission, a fence upload its geofence
-(:class:`sim.auto.Geofence`); rally points are stored and listed back. Item
+(:class:`sim.px4.auto.Geofence`); rally points are stored and listed back. Item
 reports: MISSION_CURRENT (streamed) and MISSION_ITEM_REACHED.
 """
 
@@ -13,8 +13,8 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from sim.auto import FENCE, MISSION, RALLY, TRANSFER_TIMEOUT_S, Geofence, MissionItem, Transfer
-from sim.autopilot import Autopilot
+from sim.px4.auto import FENCE, MISSION, RALLY, TRANSFER_TIMEOUT_S, Geofence, MissionItem, Transfer
+from sim.px4.autopilot import Autopilot
 
 log = logging.getLogger(__name__)
 

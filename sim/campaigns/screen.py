@@ -23,7 +23,7 @@ import numpy as np
 from companion.model.mission import Mission
 from companion.model.radio import Channel, expected_rate_bps
 from companion.planning.plan import lower_bound_s
-from sim.world import World
+from sim.world.world import World
 
 RINGS_M = (25.0, 50.0, 100.0, 200.0)
 DIRECTIONS = 12

@@ -1,7 +1,7 @@
 """``corridor world``: the simulator's world around an external autopilot.
 
 Node and jammer truth, their Zenoh reports (noise, dropout) and the Rician
-radio, as the built-in simulator runs them (:class:`sim.feed.WorldFeed`), with
+radio, as the built-in simulator runs them (:class:`sim.world.feed.WorldFeed`), with
 the vehicle's position taken from an autopilot's MAVLink telemetry
 (GLOBAL_POSITION_INT, converted to the mission's ENU frame by
 :mod:`companion.model.frames`): ArduPilot SITL's second port, PX4's
@@ -32,7 +32,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from companion.flight.autopilots import profile_for_heartbeat
 from companion.model import bus, frames
 from companion.model.mission import Mission
-from sim.feed import VehicleSample, WorldFeed, follow_companion, open_recorder, zenoh_publish
+from sim.world.feed import VehicleSample, WorldFeed, follow_companion, open_recorder, zenoh_publish
 
 log = logging.getLogger(__name__)
 

@@ -23,7 +23,7 @@ import numpy as np
 from companion.flight.recording import JAMMER_COLOR, node_color
 from companion.model import bus
 from companion.model.mission import Mission
-from sim.world import build
+from sim.world.world import build
 
 log = logging.getLogger(__name__)
 

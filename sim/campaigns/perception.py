@@ -25,10 +25,10 @@ import numpy as np
 
 from companion.flight.executor import Latency
 from companion.model.mission import Mission, Prediction
-from sim.campaign import violations, wilson, write_row
-from sim.evaluate import Run
+from sim.campaigns.campaign import violations, wilson, write_row
+from sim.evaluation.evaluate import Run
+from sim.evaluation.pool import Flight, bar, run_flights
 from sim.missionfile import dumps
-from sim.pool import Flight, bar, run_flights
 
 SIGMAS_M = (2.0, 5.0, 10.0, 20.0, 50.0)
 DROPOUTS = (0.0, 0.25, 0.5, 0.75)

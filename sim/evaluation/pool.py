@@ -1,6 +1,6 @@
 """Where the evaluator's flights run: this process, local worker processes, or a Dask cluster.
 
-Every flight is :func:`sim.evaluate.fly`, the same loop wherever it runs; a
+Every flight is :func:`sim.evaluation.evaluate.fly`, the same loop wherever it runs; a
 flight depends only on its mission, planner and seed (the built subproblems are
 chosen from a fixed ladder, not from what a process planned before), so the
 results are those of a serial run, returned in the order of the flights asked
@@ -25,7 +25,7 @@ from typing import Any
 
 from companion.flight.executor import Latency
 from companion.model.mission import Mission
-from sim.evaluate import Run, fly
+from sim.evaluation.evaluate import Run, fly
 
 
 class PoolError(ConnectionError):

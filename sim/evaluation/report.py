@@ -19,10 +19,10 @@ from companion.flight.executor import Latency
 from companion.model.mission import Mission
 from companion.planning.corridor import boundary_at_altitude
 from companion.planning.scene import PlanRequest
-from sim.claims import PAPER_TIMES_S, claims, times
-from sim.evaluate import Run
-from sim.pool import Flight, bar, run_flights
-from sim.world import World
+from sim.evaluation.claims import PAPER_TIMES_S, claims, times
+from sim.evaluation.evaluate import Run
+from sim.evaluation.pool import Flight, bar, run_flights
+from sim.world.world import World
 
 COLORS = {
     "cfc-sca": "tab:red",
@@ -45,7 +45,7 @@ def evaluate(
     workers: int = 1,
     scheduler: str | None = None,
 ) -> list[Run]:
-    """Every planner × node power × seed, in that order (see :func:`sim.pool.run_flights` for where)."""
+    """Every planner × node power × seed, in that order (see :func:`sim.evaluation.pool.run_flights` for where)."""
     flights = []
     for w in powers or [None]:
         m = mission.with_node_power(w) if w is not None else mission
@@ -308,7 +308,12 @@ def write_docs(mission: Mission, runs: list[Run], figs: list[Path], md_path: Pat
         lines.append("")
     found = claims(results)
     if found:
-        lines += ["## What the numbers say", "", "Each line is computed from the table above (`sim/claims.py`).", ""]
+        lines += [
+            "## What the numbers say",
+            "",
+            "Each line is computed from the table above (`sim/evaluation/claims.py`).",
+            "",
+        ]
         lines += [c.markdown() for c in found]
         lines.append("")
     for path in rel:

@@ -4,7 +4,7 @@ No second flight loop: :func:`fly` builds the companion's
 :class:`~companion.flight.loop.FlightLoop` — the same phases, cadence, lead
 times, hand-over, adoption of late plans, safety gate and completion test —
 and drives it with :meth:`FlightLoop.tick` on a virtual clock between steps of
-the simulator's own autopilot and physics (:class:`sim.autopilot.Autopilot`,
+the simulator's own autopilot and physics (:class:`sim.px4.autopilot.Autopilot`,
 the one ``corridor sim`` serves over MAVLink). What SITL carries over
 transports arrives here in-process: the vehicle through :class:`InProcessVehicle`
 (the loop's :class:`~companion.flight.loop.Vehicle`), the world's reports and
@@ -34,9 +34,9 @@ from companion.flight.metrics import summarize
 from companion.model import bus
 from companion.model.mission import Mission
 from companion.planning.planners import Planner, make_planner
-from sim.autopilot import Autopilot
-from sim.feed import VehicleSample, WorldFeed
-from sim.vehicle import Setpoint, VehicleParams
+from sim.px4.autopilot import Autopilot
+from sim.px4.vehicle import Setpoint, VehicleParams
+from sim.world.feed import VehicleSample, WorldFeed
 
 PHYSICS_HZ = 250.0
 LOOP_EVERY = 2  # physics steps per loop tick (the companion's loop ticks every few ms)
