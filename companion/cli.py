@@ -173,12 +173,11 @@ def cmd_companion(args: argparse.Namespace) -> int:
     from companion.model.faults import FaultSpec
     from companion.model.mission import MissionError
     from companion.model.signing import SigningKey
-    from companion.planning.planners import PLANNERS, PlannerError
+    from companion.planning.planners import PlannerKind
 
     if args.mission is None:
         raise MissionError("companion: no mission file (give MISSION or set CORRIDOR_MISSION)")
-    if args.planner not in PLANNERS:
-        raise PlannerError(f"unknown planner {args.planner!r} (expected one of {', '.join(PLANNERS)})")
+    PlannerKind.parse(args.planner)
     mission = _mission(args.mission, args.node_power_mw)
     resume = args.resume
     if args.auto_resume and not resume:
@@ -264,11 +263,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
     _mission(args.mission)
     powers = [float(x) for x in args.node_power_mw.split(",")] if args.node_power_mw else None
     planners = [p.strip() for p in args.planners.split(",") if p.strip()]
-    from companion.planning.planners import PLANNERS, PlannerError
+    from companion.planning.planners import PlannerKind
 
-    unknown = [p for p in planners if p not in PLANNERS]
-    if unknown:
-        raise PlannerError(f"unknown planner {unknown[0]!r} (expected one of {', '.join(PLANNERS)})")
+    for p in planners:
+        PlannerKind.parse(p)
     command = "corridor " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["eval"] else "corridor eval"
     docs = Path(args.docs) if args.docs else None
     from companion.flight.executor import Latency
@@ -325,14 +323,13 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def cmd_campaign(args: argparse.Namespace) -> int:
     from companion.flight.executor import Latency
-    from companion.planning.planners import PLANNERS, PlannerError
+    from companion.planning.planners import PlannerKind
     from sim.campaigns import campaign  # flies the simulator in-process: imported by this subcommand only
     from sim.evaluation.pool import default_workers
 
     planners = [p.strip() for p in args.planners.split(",") if p.strip()]
-    unknown = [p for p in planners if p not in PLANNERS]
-    if unknown or not planners:
-        raise PlannerError(f"unknown planner {unknown[0] if unknown else ''!r} (expected one of {', '.join(PLANNERS)})")
+    for p in planners or [""]:
+        PlannerKind.parse(p)
     out = Path(args.out)
     command = "corridor " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["campaign"] else "corridor campaign random"
     workers = default_workers() if args.workers is None else args.workers
@@ -376,12 +373,11 @@ def _predictions(text: str) -> tuple:
 
 def cmd_perception(args: argparse.Namespace) -> int:
     from companion.flight.executor import Latency
-    from companion.planning.planners import PLANNERS, PlannerError
+    from companion.planning.planners import PlannerKind
     from sim.campaigns import perception  # flies the simulator in-process: imported by this subcommand only
     from sim.evaluation.pool import default_workers
 
-    if args.planner not in PLANNERS:
-        raise PlannerError(f"unknown planner {args.planner!r} (expected one of {', '.join(PLANNERS)})")
+    PlannerKind.parse(args.planner)
     for path in args.missions:
         _mission(path)  # validate before flying anything
     out = Path(args.out)

@@ -115,3 +115,19 @@ def test_bad_fault_key_or_journal_is_one_line(tmp_path: Path) -> None:
     mission_file.write_text((MISSIONS / "reference.toml").read_text() + '\n[autopilot]\nlink_loss = "drop"\n')
     r = corridor("plan", str(mission_file))
     assert r.returncode == 2 and "link_loss" in r.stderr and "m.toml" in r.stderr
+
+
+def test_an_unknown_planner_is_one_line_and_nothing_is_flown(tmp_path: Path) -> None:
+    reference = str(MISSIONS / "reference.toml")
+    runs = [
+        ("eval", reference, "--planners", "cfc-sca-fast,teleport", "--seeds", "1", "--out", str(tmp_path / "e")),
+        ("campaign", "random", "--missions", "1", "--planners", "teleport", "--out", str(tmp_path / "r")),
+        ("campaign", "perception", reference, "--planner", "teleport", "--out", str(tmp_path / "p")),
+    ]
+    for args in runs:
+        run = corridor(*args)
+        lines = run.stderr.strip().splitlines()
+        assert run.returncode == 2, (args, run.stderr)
+        assert lines == [lines[-1]] and "unknown planner 'teleport'" in lines[-1] and "cfc-sca-fast" in lines[-1]
+        out = Path(args[-1])
+        assert not out.exists() or not any(out.rglob("*.json")), args

@@ -13,6 +13,7 @@ under the true expected-rate model, keeping the paper's K as the upper end.
 
 from __future__ import annotations
 
+import enum
 import logging
 import math
 import time
@@ -846,7 +847,27 @@ def fallback(previous: Plan, req: PlanRequest, solve_time_s: float, why: str) ->
     )
 
 
-PLANNERS = ("cfc-sca", "cfc-sca-fast", "astar-sca", "dwa", "oracle", "cfc-sca-paper", "astar-sca-paper")
+class PlannerKind(enum.StrEnum):
+    """The planners, by the name the command line, mission files and results use."""
+
+    CFC_SCA = "cfc-sca"  # CFC initial path, minimum-time SCA on the coarse grid, polished on the paper's
+    CFC_SCA_FAST = "cfc-sca-fast"  # the same on the coarse grid only: the companion's default
+    ASTAR_SCA = "astar-sca"  # the A* initial path instead of the corridor
+    DWA = "dwa"  # a dynamic-window baseline, no optimisation
+    ORACLE = "oracle"  # cfc-sca given the true motion of every node and jammer by its caller
+    CFC_SCA_PAPER = "cfc-sca-paper"  # the paper's protocol: K fixed from the CFC initial path
+    ASTAR_SCA_PAPER = "astar-sca-paper"  # the paper's A* baseline: K fixed from the A* initial path
+
+    @classmethod
+    def parse(cls, name: str) -> PlannerKind:
+        """The planner called ``name``; :class:`PlannerError` naming the choices when there is none."""
+        try:
+            return cls(name)
+        except ValueError:
+            raise PlannerError(f"unknown planner {name!r} (expected one of {', '.join(PLANNERS)})") from None
+
+
+PLANNERS = tuple(k.value for k in PlannerKind)
 
 #: The coarse grid: 1 s intervals checked at ends and midpoints. Margins cover
 #: what can happen between check points: speed a·h/16, chord sagitta, the
@@ -865,29 +886,29 @@ FAST_GRID = ScaConfig(
 PAPER_GRID = ScaConfig(interval_slots=1, midpoints=False, max_iterations=4)
 
 
-def make_planner(name: str, mission: Mission) -> Planner:
-    """A planner by name (see :data:`PLANNERS`)."""
-    if name == "cfc-sca":
-        return CfcScaPlanner(mission, name, FAST_GRID, PAPER_GRID)
-    if name == "cfc-sca-fast":
-        return CfcScaPlanner(mission, name, FAST_GRID)
-    if name == "oracle":  # cfc-sca, given the true motion of every node and jammer by its caller
-        return CfcScaPlanner(mission, name, FAST_GRID, PAPER_GRID, wants_truth=True)
-    if name == "astar-sca":
+def make_planner(name: PlannerKind | str, mission: Mission) -> Planner:
+    """A planner by name (see :class:`PlannerKind`)."""
+    kind = PlannerKind.parse(name)
+    label = kind.value
+    if kind is PlannerKind.CFC_SCA:
+        return CfcScaPlanner(mission, label, FAST_GRID, PAPER_GRID)
+    if kind is PlannerKind.CFC_SCA_FAST:
+        return CfcScaPlanner(mission, label, FAST_GRID)
+    if kind is PlannerKind.ORACLE:
+        return CfcScaPlanner(mission, label, FAST_GRID, PAPER_GRID, wants_truth=True)
+    if kind is PlannerKind.ASTAR_SCA:
         from companion.planning.astar import astar_initial_path
 
-        return CfcScaPlanner(mission, name, FAST_GRID, initial=astar_initial_path)
-    if name == "cfc-sca-paper":  # the paper's protocol: K fixed from the CFC initial path
-        return CfcScaPlanner(mission, name, FAST_GRID, fixed_horizon=True)
-    if name == "astar-sca-paper":  # the paper's A* baseline: K fixed from the A* initial path
+        return CfcScaPlanner(mission, label, FAST_GRID, initial=astar_initial_path)
+    if kind is PlannerKind.CFC_SCA_PAPER:
+        return CfcScaPlanner(mission, label, FAST_GRID, fixed_horizon=True)
+    if kind is PlannerKind.ASTAR_SCA_PAPER:
         from companion.planning.astar import astar_initial_path
 
-        return CfcScaPlanner(mission, name, FAST_GRID, initial=astar_initial_path, fixed_horizon=True)
-    if name == "dwa":
-        from companion.planning.dwa import DwaPlanner
+        return CfcScaPlanner(mission, label, FAST_GRID, initial=astar_initial_path, fixed_horizon=True)
+    from companion.planning.dwa import DwaPlanner
 
-        return DwaPlanner(mission, name)
-    raise PlannerError(f"unknown planner {name!r} (expected one of {', '.join(PLANNERS)})")
+    return DwaPlanner(mission, label)
 
 
-__all__ = ["PLANNERS", "CfcScaPlanner", "Planner", "PlannerError", "fallback", "make_planner"]
+__all__ = ["PLANNERS", "CfcScaPlanner", "Planner", "PlannerError", "PlannerKind", "fallback", "make_planner"]
