@@ -151,6 +151,42 @@ def test_a_small_campaign_and_its_aggregate(tmp_path: Path) -> None:
     assert "## Limit violations" in text and text.count("`missions/") >= len(agg["failures"])
 
 
+def test_the_failure_table_says_what_each_failed_flight_saw(tmp_path: Path) -> None:
+    def row(name: str, completed: bool, collected: float, first_s: float | None, rejected: int) -> dict:
+        return {
+            "planner": "cfc-sca-fast",
+            "mission": name,
+            "mission_file": f"missions/{name}.toml",
+            "feasible": True,
+            "completed": completed,
+            "exit": "completed" if completed else "timeout",
+            "bits_required": {"n1": 100e3, "n2": 50e3},
+            "bits_collected": {"n1": 100e3, "n2": collected},
+            "mission_time_s": 80.0 if completed else None,
+            "lower_bound_s": 60.0,
+            "first_plan_s": first_s,
+            "replans": 40,
+            "replans_rejected": rejected,
+            "replans_improved": 3,
+            "end_error_m": 2.0 if completed else 212.4,
+        }
+
+    rows = [row("a", True, 50e3, 1.0, 0), row("b", False, 50e3, 31.7, 7), row("c", False, 20e3, None, 0)]
+    results = {"latency": "measured", "campaign": {"missions": 3, "seed": 9, "time_limit_s": 300.0}, "runs": rows}
+    agg = campaign.aggregate(results)
+    failures = agg["planners"]["cfc-sca-fast"]["failures"]
+    assert [(f["mission_file"], f["nodes"], f["first_plan_s"], f["replans_rejected"]) for f in failures] == [
+        ("missions/b.toml", 2, 31.7, 7),
+        ("missions/c.toml", 2, None, 0),
+    ]
+    docs = tmp_path / "mc.md"
+    campaign.write_docs(results, agg, docs, "corridor campaign random --missions 3 --seed 9")
+    text = docs.read_text()
+    assert "1 of the 2 failures collected every bit and did not reach the end in time; 1 ended short of data" in text
+    assert "| cfc-sca-fast | `missions/b.toml` | 2 | timeout | none | 31.7 | 7 / 40 | 3 | 212 |" in text
+    assert "| `missions/c.toml` | 2 | timeout before the first plan | n2 30.0 kbit | – | 0 / 40 |" in text
+
+
 @pytest.mark.slow
 def test_a_small_perception_sweep_and_its_cells(tmp_path: Path) -> None:
     from sim.campaigns import perception

@@ -215,6 +215,13 @@ def aggregate(results: dict[str, Any]) -> dict[str, Any]:
                         for k, v in (r.get("bits_collected") or {}).items()
                         if r["bits_required"][k] - v > 1e-6
                     },
+                    # what the flight loop saw: for telling a slow plan from a lost one
+                    "nodes": len(r["bits_required"]),
+                    "first_plan_s": r.get("first_plan_s"),
+                    "replans": r.get("replans"),
+                    "replans_rejected": r.get("replans_rejected"),
+                    "replans_improved": r.get("replans_improved"),
+                    "end_error_m": r.get("end_error_m"),
                 }
                 for r in feasible
                 if not r.get("completed")
@@ -346,13 +353,31 @@ def write_docs(results: dict[str, Any], aggregated: dict[str, Any], md_path: Pat
         "## Failures (feasible, not completed)",
         "",
     ]
-    any_failure = False
-    for planner, a in aggregated["planners"].items():
-        for f in a["failures"]:
-            any_failure = True
-            short = ", ".join(f"{k} {v / 1e3:.1f} kbit" for k, v in f["bits_short"].items()) or "–"
-            lines.append(f"- {planner}: `{f['mission_file']}`: {f['reason']} (data short: {short})")
-    if not any_failure:
+    failures = [(planner, f) for planner, a in aggregated["planners"].items() for f in a["failures"]]
+    if failures:
+        all_data = [f for _, f in failures if not f["bits_short"]]
+        lines += [
+            f"{len(all_data)} of the {len(failures)} failures collected every bit and did not reach the end in time; "
+            f"{len(failures) - len(all_data)} ended short of data. A replan is rejected when it is not flown "
+            "(failed, a fallback, or stopped by the safety gate); the first plan's time is its measured solve.",
+            "",
+            "| planner | mission | nodes | why | data short | first plan (s) | replans rejected / made "
+            "| improved | end error (m) |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+
+        def number(x: float | None, fmt: str) -> str:
+            return "–" if x is None else format(x, fmt)
+
+        for planner, f in failures:
+            short = ", ".join(f"{k} {v / 1e3:.1f} kbit" for k, v in f["bits_short"].items()) or "none"
+            lines.append(
+                f"| {planner} | `{f['mission_file']}` | {f.get('nodes', '–')} | {f['reason']} | {short} "
+                f"| {number(f.get('first_plan_s'), '.1f')} "
+                f"| {f.get('replans_rejected', '–')} / {f.get('replans', '–')} "
+                f"| {f.get('replans_improved', '–')} | {number(f.get('end_error_m'), '.0f')} |"
+            )
+    else:
         lines.append("None.")
     lines += ["", "## Limit violations", ""]
     flagged = [(planner, v) for planner, a in aggregated["planners"].items() for v in a["violation_list"]]
