@@ -13,7 +13,7 @@ import time
 import pytest
 from conftest import MISSIONS
 
-from companion.flight.executor import DeterministicLatency, Latency, RequestKind, ThreadedExecutor
+from companion.flight.executor import DeterministicLatency, Latency, RequestKind, ThreadedExecutor, VirtualExecutor
 from companion.model.mission import Mission
 from companion.planning.plan import Plan
 from companion.planning.planners import Planner, make_planner
@@ -78,6 +78,40 @@ def test_the_threaded_worker_survives_any_exception() -> None:
     assert [r.plan is None for r in results] == [False, True, True]
     assert "AssertionError" in results[1].error and "IndexError" in results[2].error
     assert ex.errors == 2
+
+
+class Descheduled:
+    """A real planner whose process waits ``off_s`` off the CPU before each plan, as when other work holds it."""
+
+    def __init__(self, inner: Planner, off_s: float) -> None:
+        self.inner, self.off_s = inner, off_s
+        self.name = inner.name
+
+    def __getattr__(self, name: str):
+        return getattr(self.inner, name)
+
+    def plan(self, req: PlanRequest) -> Plan:
+        time.sleep(self.off_s)
+        return self.inner.plan(req)
+
+
+def test_a_measured_latency_is_not_charged_the_time_the_solve_waited_for_a_core() -> None:
+    mission = reference()
+    req = PlanRequest.initial(mission, oracle=True)
+    results = {}
+    for off_s in (0.0, 2.0):
+        ex = VirtualExecutor(Descheduled(make_planner("dwa", mission), off_s), Latency.MEASURED)
+        wall0 = time.perf_counter()
+        ex.submit(RequestKind.FIRST, req, None, 100.0)
+        wall_s = time.perf_counter() - wall0
+        ready_s = ex.next_ready_s()
+        assert ready_s is not None and ex.collect(ready_s - 1e-6) == []  # not before its latency has passed
+        (result,) = ex.collect(ready_s)
+        assert result.plan is not None and result.plan.usable
+        assert 0.0 < result.latency_s <= wall_s and ready_s == pytest.approx(100.0 + result.latency_s)
+        results[off_s] = (result.latency_s, wall_s)
+    latency_s, wall_s = results[2.0]
+    assert wall_s >= 2.0 and latency_s < wall_s - 1.5  # the 2 s off the CPU are not the flight's
 
 
 def test_planner_bugs_do_not_end_the_flight() -> None:

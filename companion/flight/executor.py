@@ -55,7 +55,7 @@ class PlanResult:
 class Latency(enum.Enum):
     """How the virtual executor times a solve."""
 
-    MEASURED = "measured"  # the solve's wall time on this machine
+    MEASURED = "measured"  # the solve's time on this machine with a core to itself (see VirtualExecutor)
     DETERMINISTIC = "deterministic"  # a fixed rule of the solve's work, so a seed gives one flight
 
 
@@ -184,7 +184,13 @@ class ThreadedExecutor:
 
 
 class VirtualExecutor:
-    """Solves in-process at submit time; the result is collected at submit time plus its latency."""
+    """Solves in-process at submit time; the result is collected at submit time plus its latency.
+
+    A measured latency is the solve's wall time or this process's CPU time over it, whichever is less: the time
+    the solve takes with a core to itself. Time the process spends waiting for a core (other flights, a test
+    suite, anything else on the machine) is not charged to the flight, so a campaign's results do not depend on
+    how much else runs beside it; a solver that ran on several cores at once is still charged its wall time.
+    """
 
     def __init__(
         self,
@@ -210,12 +216,12 @@ class VirtualExecutor:
         _prepare(self.planner, prepare)
 
     def submit(self, kind: RequestKind, req: PlanRequest, previous: Plan | None, now_s: float) -> None:
-        wall0 = time.perf_counter()
+        wall0, cpu0 = time.perf_counter(), time.process_time()
         plan, error = _solve(self.planner, kind, req, previous)
-        wall = time.perf_counter() - wall0
+        wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
         if error:
             self._errors += 1
-        latency = wall if self.latency is Latency.MEASURED else self.rule(kind)
+        latency = min(wall, cpu) if self.latency is Latency.MEASURED else self.rule(kind)
         self._pending = [(now_s + latency, PlanResult(kind, req, plan, latency, now_s, error))]
 
     def collect(self, now_s: float) -> list[PlanResult]:
