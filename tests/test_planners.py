@@ -139,7 +139,42 @@ def test_the_sca_reference_and_guess_are_held_in_the_geofence_and_altitude_band(
         assert np.all(pts[:, 0] >= x0) and np.all(pts[:, 0] <= x1)
         assert np.all(pts[:, 1] >= y0) and np.all(pts[:, 1] <= y1)
         assert np.all(pts[:, 2] >= u.min_alt_m) and np.all(pts[:, 2] <= u.max_alt_m)
-    assert np.isclose(ref[:, 0].max(), x1)  # held at the fence, not dropped: the path's shape stays inside
+    assert np.isclose(ref[:, 0].max(), prob.box_hi_m[0])  # held at the box's edge, not dropped: the shape stays
+
+
+def test_the_coarse_grid_keeps_its_check_points_in_by_what_a_trajectory_bulges_between_them(
+    reference: Mission,
+) -> None:
+    """Between two check points Δ apart a trajectory with |a| ≤ a_max strays at most a_max·Δ²/8 past their chord:
+    the coarse grid's box must sit that far inside the geofence and the altitude band, or a plan that rides the
+    fence is refused on the slot grid (random-1-0000: "warm replan not verified: leaves the geofence")."""
+    planner = make_planner("cfc-sca-fast", reference)
+    prob = planner.problem(planner.coarse, 20)
+    spacing_s = prob.h_s / prob.points_per_interval
+    bulge_m = reference.uav.max_accel_m_s2 * spacing_s**2 / 8.0
+    (x0, y0), (x1, y1) = reference.uav.geofence_m
+    u = reference.uav
+    inside_lo = prob.box_lo_m - np.array([x0, y0, u.min_alt_m])
+    inside_hi = np.array([x1, y1, u.max_alt_m]) - prob.box_hi_m
+    assert np.all(inside_lo >= bulge_m) and np.all(inside_hi >= bulge_m)
+
+
+def test_a_plan_starts_and_ends_on_the_limits_and_rides_the_fence(reference: Mission) -> None:
+    """Start at the altitude floor, end on the geofence's edge at the floor, the node beyond the fence: a cold plan
+    is found (the box's margin gives way at the pinned start and end) and the independent check passes it."""
+    data = mission_dict(REFERENCE)
+    data["obstacles"] = []
+    data["uav"]["geofence_m"] = [[-200.0, -200.0], [1200.0, 300.0]]  # n1 starts at y = 350 m, 50 m beyond
+    data["uav"]["start_m"] = [0.0, 0.0, 10.0]
+    data["uav"]["end_m"] = [1000.0, 299.9, 10.0]
+    mission = Mission.from_dict(data)
+    plan = make_planner("cfc-sca-fast", mission).plan(PlanRequest.initial(mission, oracle=True))
+    assert plan.usable, plan.detail
+    out = plan.to_json(mission)
+    assert violations(data, out) == []
+    assert expected_data_bits(data, out)["n1"] >= data["nodes"][0]["data_bits"]
+    position_m = np.asarray(out["position_m"])
+    assert position_m[:, 1].max() > 299.5  # it does ride the fence
 
 
 def test_a_cold_plan_searches_no_horizon_longer_than_the_time_left(reference: Mission) -> None:

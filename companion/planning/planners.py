@@ -870,7 +870,8 @@ class PlannerKind(enum.StrEnum):
 PLANNERS = tuple(k.value for k in PlannerKind)
 
 #: The coarse grid: 1 s intervals checked at ends and midpoints. Margins cover
-#: what can happen between check points: speed a·h/16, chord sagitta, the
+#: what can happen between check points: speed a·h/16, chord sagitta (a·(h/2)²/8
+#: = 0.16 m at 5 m/s², for the altitude band and the geofence alike), the
 #: quadrature of the data sum.
 FAST_GRID = ScaConfig(
     interval_slots=10,
@@ -878,6 +879,7 @@ FAST_GRID = ScaConfig(
     speed_margin_m_s=0.35,
     obstacle_margin_m=0.8,
     altitude_margin_m=0.25,
+    fence_margin_m=0.25,
     rate_margin=0.03,
     data_margin=0.02,
     max_iterations=8,

@@ -11,7 +11,8 @@ Each subproblem, linearised at the previous iterate w_r (positions at the
 
 * speed and acceleration: |v|² ≤ v_max², |a|² ≤ a_max² (second-order cones;
   |a| is linear in time within an interval, so interval ends suffice);
-* altitude band and geofence: bounds at the check points;
+* altitude band and geofence: bounds at the check points (tightened on coarse grids by what a trajectory
+  can bulge between them);
 * obstacles: one half-space per (point, obstacle) chosen at w_r — the tangent
   of the inflated cylinder (a convex restriction of constraint 66), or the
   overflight floor z ≥ h + d_safe where the reference is already above it
@@ -77,6 +78,7 @@ class ScaConfig:
     speed_margin_m_s: float = 0.0
     obstacle_margin_m: float = 0.2
     altitude_margin_m: float = 0.0
+    fence_margin_m: float = 0.0
     rate_margin: float = 0.02
     data_margin: float = 0.005
     accel_weight: float = 1.0
@@ -240,6 +242,7 @@ class ConvexSubproblem:
             "thr": (nn, p_),
             "wmask": (nn, p_),
             "half": (4 * nm, p_),
+            "shift": (3, p_),
             "sigma": (1, n),
             "start": (9, 1),
             "end": (3, 1),
@@ -253,7 +256,8 @@ class ConvexSubproblem:
         vmax2 = (u.max_speed_m_s - cfg.speed_margin_m_s) ** 2
         (x0, y0), (x1, y1) = u.geofence_m
         zlo, zhi = u.min_alt_m + cfg.altitude_margin_m, u.max_alt_m - cfg.altitude_margin_m
-        box_lo, box_hi = [x0, y0, zlo], [x1, y1, zhi]
+        fm = cfg.fence_margin_m
+        box_lo, box_hi = [x0 + fm, y0 + fm, zlo], [x1 - fm, y1 - fm, zhi]
         self.box_lo_m, self.box_hi_m = np.array(box_lo), np.array(box_hi)  # what the positions are held in
         tau = 0.5 * self.h_s
         h = self.h_s
@@ -322,7 +326,8 @@ class ConvexSubproblem:
             else:
                 c_end = (k - 1) * ppi + ppi - 1
                 con(ca.sumsqr(a), -inf, u.max_accel_m_s2**2)
-                con(p, box_lo, box_hi)
+                if k < n:  # (the end point is pinned to end_m)
+                    con(p - par["shift"][:, c_end], box_lo, box_hi)
                 r_lb = rows(c_end, p, v, elastic[ppi - 1] if k < n else 0.0)
                 if nn:
                     booked = par["wmask"][:, c_end] * r_lb
@@ -331,7 +336,7 @@ class ConvexSubproblem:
                     c_mid = k * ppi
                     wm = p + v * tau + a * tau**2 / 2 + jerk * tau**3 / 6
                     vm = v + a * tau + jerk * tau**2 / 2
-                    con(wm, box_lo, box_hi)
+                    con(wm - par["shift"][:, c_mid], box_lo, box_hi)
                     r_mid = rows(c_mid, wm, vm, elastic[0])
                     if nn:
                         booked = booked + par["wmask"][:, c_mid] * r_mid
@@ -440,6 +445,7 @@ class ConvexSubproblem:
             half[4 * k + 3] = np.where(use_xy, nrm @ c + ob.radius_m + safe, np.where(use_z, ob.height_m + safe, 0.0))
         sigma = (np.arange(n) < sp.active).astype(float)[None, :]
         return {
+            "shift": self._box_shift(sp, times),
             "ref": ref.T,
             "nodes": sp.node_m.reshape(p, -1).T,
             "jams": sp.jammer_m.reshape(p, -1).T,
@@ -454,6 +460,25 @@ class ConvexSubproblem:
             "end": sp.end_m,
             "q": (sp.remaining_bits > 0.0).astype(float),
         }
+
+    def _box_shift(self, sp: Subproblem, times: np.ndarray) -> np.ndarray:
+        """(3, P) m: how far each check point's box (``box_lo_m``..``box_hi_m``) is moved to hold the start or the
+        end, where one of those lies in the margin between the box and the true fence or band.
+
+        The margin keeps what a trajectory bulges between check points inside the true limits, but the start and
+        the end are pinned: from rest at the altitude floor a jerk-limited climb is 0.1 m up at the first midpoint,
+        and it comes to rest at an end on the floor from no higher (the box a margin up would make every horizon
+        infeasible). So the first midpoint's box is moved to hold the start, and the last active midpoint's and
+        every point after it (frozen at the end) to hold the end; the box keeps its size.
+        """
+
+        def off(point_m: np.ndarray) -> np.ndarray:
+            return np.minimum(point_m - self.box_lo_m, 0.0) + np.maximum(point_m - self.box_hi_m, 0.0)
+
+        shift = np.zeros((3, self.p))
+        shift[:, times <= 0.5 * self.h_s + 1e-9] = off(np.asarray(sp.start.position_m))[:, None]
+        shift[:, times >= (sp.active - 0.5) * self.h_s - 1e-9] = off(np.asarray(sp.end_m))[:, None]
+        return shift
 
     def solve(self, sp: Subproblem, x0: np.ndarray, robust: bool = True) -> SubSolution:
         """One convex solve from the raw guess ``x0`` (see :meth:`guess`).
