@@ -466,10 +466,11 @@ class ConvexSubproblem:
         end, where one of those lies in the margin between the box and the true fence or band.
 
         The margin keeps what a trajectory bulges between check points inside the true limits, but the start and
-        the end are pinned: from rest at the altitude floor a jerk-limited climb is 0.1 m up at the first midpoint,
-        and it comes to rest at an end on the floor from no higher (the box a margin up would make every horizon
-        infeasible). So the first midpoint's box is moved to hold the start, and the last active midpoint's and
-        every point after it (frozen at the end) to hold the end; the box keeps its size.
+        the end are pinned: from rest on the altitude floor a jerk-limited climb is at most 0.1 m up by the first
+        midpoint, and one that comes to rest on the floor is at most 0.1 m above it at the last midpoint, so a
+        box a margin (0.25 m) up made every horizon infeasible. The first midpoint's box is moved to hold the
+        start, and the last active midpoint's and every point's after it (frozen at the end) to hold the end;
+        the box keeps its size.
         """
 
         def off(point_m: np.ndarray) -> np.ndarray:
