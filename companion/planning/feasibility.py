@@ -33,7 +33,8 @@ class NodeBound:
     node_id: str
     best_rate_bps: float
     best_t_s: float
-    best_position_m: tuple[float, float, float]
+    #: ENU m; None when no point near the node was inside the envelope and reachable in time at any step
+    best_position_m: tuple[float, float, float] | None
     max_bits: float
     required_bits: float
     min_rate_bps: float
@@ -43,6 +44,11 @@ class NodeBound:
         return self.best_rate_bps >= self.min_rate_bps and self.max_bits >= self.required_bits
 
     def reason(self) -> str:
+        if self.best_position_m is None:
+            return (
+                f"{self.node_id}: no point within {GRID_HALF_M:.0f} m of its position is inside the geofence, "
+                "clear of the obstacles and reachable in time at any step of the horizon"
+            )
         x, y, z = self.best_position_m
         where = f"at t = {self.best_t_s:.0f} s, ({x:.0f}, {y:.0f}, {z:.0f}) m"
         if self.best_rate_bps < self.min_rate_bps:
@@ -86,7 +92,7 @@ def node_bounds(req: PlanRequest, horizon_s: float) -> list[NodeBound]:
         need = float(req.remaining_bits[i])
         if need <= 0.0:
             continue
-        best = (-1.0, 0.0, (0.0, 0.0, 0.0))
+        best: tuple[float, float, tuple[float, float, float] | None] = (-1.0, 0.0, None)
         total_bits = 0.0
         for k, t in enumerate(times):
             w = grid + np.array([nodes_t[k, i, 0], nodes_t[k, i, 1], 0.0])
