@@ -41,6 +41,7 @@ from companion.planning.sca import (
     Subproblem,
     SubSolution,
     intervals_for,
+    ladder_size,
     ladder_sizes,
     subproblem,
 )
@@ -66,6 +67,16 @@ FEASIBILITY_HORIZON_S = DEFAULT_MAX_DURATION_S
 IMPROVEMENT = 0.02
 #: The horizons a cold plan probes above the fastest path when that path is short of data, × its duration.
 GALLOP = (1.1, 1.25, 1.5, 2.0)
+#: A bisection probe may solve a larger subproblem its search has solved already, up to this × its intervals.
+REUSE_RATIO = 1.8
+#: The largest subproblem (intervals) on which IPOPT takes over from fatrop in a probe that can only improve a plan
+#: the search holds already (the other seed below it, the polish). On small ones it is cheap and finds what fatrop
+#: misses (the reference mission's direct seed: 51 s, not 52, for 2 s of solving); on larger ones it costs more than
+#: it gains: multi-node (121 intervals) 25 s of a first plan for 1 s of horizon (99 s, not 100), random-1-0016 (297
+#: intervals, five nodes) 63 s for none (13 s to build IPOPT, 12–17 s a solve).
+FALLBACK_MAX_INTERVALS = 90
+#: The share of the time left a cold plan's longest horizon may give up to land on a ladder size (see _longest).
+LONGEST_SLACK = 0.02
 
 
 class PlannerError(RuntimeError):
@@ -130,6 +141,7 @@ class CfcScaPlanner:
         self.fixed_horizon = fixed_horizon  # the paper's protocol: K from the initial path, no time search
         self._warm_count = 0
         self._sigmas = mission.planner.uncertainty_sigmas  # the margin of the plan being made (see _plan)
+        self._solved_sizes: set[tuple[ScaConfig, int]] = set()  # what the search being made solved (see _bisect)
 
     # ---------------------------------------------------------------- helpers
     def problem(self, config: ScaConfig, intervals: int) -> ConvexSubproblem:
@@ -321,6 +333,7 @@ class CfcScaPlanner:
         robust: bool = True,
     ) -> _Attempt:
         prob = self.problem(cfg, size)
+        self._solved_sizes.add((cfg, prob.n))
         ref, states = self._reference(prob, active, path_m)
         guess = prob.guess(states, np.zeros((prob.n, 3)))
         return self._sca(req, prob, active, ref, guess, iterations, stop_when_feasible, robust)
@@ -359,15 +372,20 @@ class CfcScaPlanner:
     ) -> tuple[_Attempt, int, _Attempt]:
         """Smallest feasible number of intervals in (lo, hi], each probe re-timing the best plan so far.
 
-        Each probe solves the ladder size of its own horizon: no frozen intervals beyond a few (a
-        subproblem of the upper end's size would carry up to twice the intervals the probe uses)."""
+        Each probe solves the ladder size of its own horizon, or a larger size this search has solved already
+        when that carries at most :data:`REUSE_RATIO` × the intervals the probe uses: building a size costs
+        about what a probe's solves on it do (random-1-0016's first plan built 220 intervals, 16 s, for one probe
+        of 168 that fell short in one solve of 3 s; on its 297 it would have taken about 4 s). Only this
+        search's sizes count, not what happens to be built, so a plan does not depend on what came before it."""
         while hi - lo > 1:
             mid = (lo + hi) // 2
+            reuse = [size for c, size in self._solved_sizes if c == cfg and mid <= size <= REUSE_RATIO * mid]
+            size = min(reuse) if reuse else mid
             att = _counted(
                 stats,
                 cfg,
                 mid,
-                self._probe(req, cfg, mid, best.trajectory.position_m, mid, cfg.max_iterations, True, False),
+                self._probe(req, cfg, mid, best.trajectory.position_m, size, cfg.max_iterations, True, False),
             )
             log.debug("probe %d: %s after %d iterations %s", mid, att.feasible, att.iterations, att.reason)
             if att.feasible:
@@ -421,7 +439,10 @@ class CfcScaPlanner:
         direct = self._direct_seed(req, cfg)
         if direct is not None:
             seeds.append((*direct, n_lo))
-        order = sorted(range(len(seeds)), key=lambda i: seeds[i][0])  # stable: the initial path first on a tie
+        # the shorter first; where both are cut to the time left, the shorter path (random-1-0016's first plan
+        # spent 38 s of IPOPT on Algorithm 1's 300+ s path squeezed into 297 intervals before the direct path);
+        # stable: the initial path first on a tie
+        order = sorted(range(len(seeds)), key=lambda i: (seeds[i][0], len(seeds[i][1])))
         # the seeds still to try below the best horizon: all but the one that found it (the gallop: the path's)
         pending = deque(i for i in order if best is None or i != 0)
         while pending:
@@ -432,7 +453,13 @@ class CfcScaPlanner:
                 found = best is not None
             elif min(n_seed, best_n - 1) > floor_n + 1:
                 n_try = min(n_seed, best_n - 1)
-                att = _counted(stats, cfg, n_try, self._probe(req, cfg, n_try, seed_m, n_try, cfg.max_iterations, True))
+                # a plan is in hand: IPOPT takes over only where it is cheap (see FALLBACK_MAX_INTERVALS)
+                att = _counted(
+                    stats,
+                    cfg,
+                    n_try,
+                    self._probe(req, cfg, n_try, seed_m, n_try, cfg.max_iterations, True, _cheap_fallback(n_try)),
+                )
                 found = att.feasible
                 if found:
                     best, best_n, last = self._bisect(req, cfg, att, n_try, floor_n, stats)
@@ -568,6 +595,7 @@ class CfcScaPlanner:
         ``previous``: the plan flown on if this one fails (see :meth:`_improved`)."""
         t_start = time.perf_counter()
         cfg = self.coarse
+        self._solved_sizes = set()
         dt = self.mission.planner.slot_s
         path = self.initial(req)
         paper_slots = path.slots
@@ -598,7 +626,10 @@ class CfcScaPlanner:
             log.warning("%s: no feasible plan (%s)", self.name, detail)
             return self._result(req, last, SolveStatus.FAILED, t_start, stats, path.position_m, paper_slots, detail)
         if not self.fixed_horizon:
-            polish = self._probe(req, cfg, best_n, best.trajectory.position_m, best_n, cfg.max_iterations, False)
+            # the plan is verified already: IPOPT takes over only where it is cheap (see FALLBACK_MAX_INTERVALS)
+            polish = self._probe(
+                req, cfg, best_n, best.trajectory.position_m, best_n, cfg.max_iterations, False, _cheap_fallback(best_n)
+            )
             stats["iterations"] += polish.iterations
             if polish.feasible:
                 best = polish
@@ -744,6 +775,12 @@ def _counted(stats: dict, cfg: ScaConfig, active: int, att: _Attempt) -> _Attemp
     return att
 
 
+def _cheap_fallback(intervals: int) -> bool:
+    """Whether IPOPT takes over a probe of ``intervals`` that can only improve a plan in hand (see
+    :data:`FALLBACK_MAX_INTERVALS`)."""
+    return ladder_size(intervals) <= FALLBACK_MAX_INTERVALS
+
+
 def _shortfall(req: PlanRequest, counted: np.ndarray) -> float:
     """The data still missing (bit) over all nodes when each collects ``counted`` (N,) bit."""
     return float(np.sum(np.maximum(req.remaining_bits - counted, 0.0)))
@@ -772,8 +809,13 @@ def _evidence(req: PlanRequest) -> list[str]:
 
 
 def _longest(req: PlanRequest, cfg: ScaConfig) -> int:
-    """The most intervals a cold plan from ``req`` searches: the time the flight has left."""
-    return intervals_for(req.max_duration_s, req.mission, cfg)
+    """The most intervals a cold plan from ``req`` searches: the time the flight has left, or the ladder size below
+    it when that gives up at most :data:`LONGEST_SLACK` of it. A horizon just past a ladder size is solved on the
+    next, 35 % larger: random-1-0016's first plan probed the 300 intervals left on a build of 401, 59 s of building
+    (with IPOPT's) for 3 s of horizon."""
+    n = intervals_for(req.max_duration_s, req.mission, cfg)
+    below = [size for size in ladder_sizes(n) if size <= n]
+    return below[-1] if below and below[-1] >= (1.0 - LONGEST_SLACK) * n else n
 
 
 def _uncertain(req: PlanRequest) -> bool:
