@@ -320,3 +320,40 @@ def test_a_replan_short_of_data_is_flown_when_it_misses_less_than_the_plan_it_re
     whole = cold_replan(planner, warm, plan)
     assert whole.status in (SolveStatus.OPTIMAL, SolveStatus.FEASIBLE), whole.detail
     assert missing(whole) <= 1e-6 * owed[0]
+
+
+def test_the_longest_horizon_lands_on_a_ladder_size_only_where_that_gives_up_little_time(reference: Mission) -> None:
+    """Known answers on the coarse grid (1 s intervals): 300 s left is just past the ladder's 297 intervals, whose
+    next size is 401, so the search stops at 297 (1 % of the time given up); 40 s stays 40 (the size below, 37,
+    would give up 7.5 %); 165 s is 163, 220.5 s is 220 (a ladder size, the last interval not whole)."""
+    from companion.planning.planners import FAST_GRID, LONGEST_SLACK, _longest
+    from companion.planning.sca import ladder_sizes
+
+    req = PlanRequest.initial(reference)
+    got = {left_s: _longest(replace(req, max_duration_s=left_s), FAST_GRID) for left_s in (300.0, 40.0, 165.0, 220.5)}
+    assert got == {300.0: 297, 40.0: 40, 165.0: 163, 220.5: 220}
+    assert 297 in ladder_sizes(297) and 401 in ladder_sizes(300) and 0.01 < LONGEST_SLACK < 0.075
+
+
+def test_a_large_warm_replan_fatrop_cannot_solve_fails_without_ipopt(
+    reference: Mission, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Where fatrop gives up on a warm replan, IPOPT takes over only on subproblems up to FALLBACK_MAX_INTERVALS:
+    on larger ones the replan fails at once and the plan flies on (random-1-0016's took 25–40 s with IPOPT)."""
+    from companion.planning import planners, sca
+
+    plan = make_planner("cfc-sca-fast", reference).plan(PlanRequest.initial(reference, oracle=True))
+    assert plan.usable, plan.detail
+    t = 5.0
+    warm = replace(PlanRequest.initial(reference, oracle=True), start=plan.trajectory.sample(t), t0_s=t)
+    # fatrop stops after one iteration on every solve of this planner's subproblems
+    starved = planners.CfcScaPlanner(reference, "starved", replace(planners.FAST_GRID, solver_max_iter=1))
+    used = {}
+    for limit in (6, 10_000):  # below every warm subproblem of the reference mission's, and above
+        sca.forget_built()
+        monkeypatch.setattr(planners, "FALLBACK_MAX_INTERVALS", limit)
+        new = starved.replan(warm, plan)
+        used[limit] = any("ipopt" in prob._functions for prob in sca._BUILT.values())
+        if limit == 6:
+            assert new.status is SolveStatus.FAILED and "fatrop" in new.detail, new.detail
+    assert used == {6: False, 10_000: True}

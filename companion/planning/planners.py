@@ -711,7 +711,14 @@ class CfcScaPlanner:
                 stats,
                 cfg,
                 active,
-                self._warm(req, previous, elapsed, active, steps * self.warm_iterations, robust=active >= keep),
+                self._warm(
+                    req,
+                    previous,
+                    elapsed,
+                    active,
+                    steps * self.warm_iterations,
+                    robust=active >= keep and _cheap_fallback(active),
+                ),
             )
             if att.feasible:
                 return self._result(req, att, SolveStatus.FEASIBLE, t_start, stats, path, k, "warm")
@@ -747,8 +754,10 @@ class CfcScaPlanner:
     ) -> _Attempt:
         """``iterations`` SCA steps at ``active`` intervals from the previous plan shifted by ``elapsed``.
 
-        ``robust=False`` (an attempt to arrive earlier) gives up when the structured solver does, instead of
-        falling back to IPOPT: a horizon that is too short should fail fast."""
+        ``robust=False`` (an attempt to arrive earlier, or a subproblem larger than :data:`FALLBACK_MAX_INTERVALS`)
+        gives up when the structured solver does, instead of falling back to IPOPT: a horizon that is too short
+        should fail fast, and the plan flies on while the next replan tries again (random-1-0016's warm replans on
+        233 intervals took 25–40 s with IPOPT taking over, and came 25–33 s late)."""
         prob = self.problem(self.coarse, active)
         horizon = active * prob.h_s
         # the previous plan as it is; when asked to arrive earlier, its rest compressed onto the horizon
