@@ -333,29 +333,3 @@ def test_the_longest_horizon_lands_on_a_ladder_size_only_where_that_gives_up_lit
     got = {left_s: _longest(replace(req, max_duration_s=left_s), FAST_GRID) for left_s in (300.0, 40.0, 165.0, 220.5)}
     assert got == {300.0: 297, 40.0: 40, 165.0: 163, 220.5: 220}
     assert 297 in ladder_sizes(297) and 401 in ladder_sizes(300) and 0.01 < LONGEST_SLACK < 0.075
-
-
-def test_a_large_replan_fatrop_cannot_solve_fails_without_ipopt(
-    reference: Mission, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """Where fatrop gives up on a warm or a cold replan (a plan flies meanwhile), IPOPT takes over only on
-    subproblems up to FALLBACK_MAX_INTERVALS: on larger ones the replan fails at once and the plan flies on
-    (random-1-0016's warm replans took 25–40 s with IPOPT, random-1-0000's cold ones ran it to its limit)."""
-    from companion.planning import planners, sca
-
-    plan = make_planner("cfc-sca-fast", reference).plan(PlanRequest.initial(reference, oracle=True))
-    assert plan.usable, plan.detail
-    t = 5.0
-    warm = replace(PlanRequest.initial(reference, oracle=True), start=plan.trajectory.sample(t), t0_s=t)
-    # fatrop stops after one iteration on every solve of this planner's subproblems
-    starved = planners.CfcScaPlanner(reference, "starved", replace(planners.FAST_GRID, solver_max_iter=1))
-    used = {}
-    for how, replan in (("warm", starved.replan), ("cold", lambda r, p: cold_replan(starved, r, p))):
-        for limit in (6, 10_000):  # below every subproblem of the reference mission's, and above
-            sca.forget_built()
-            monkeypatch.setattr(planners, "FALLBACK_MAX_INTERVALS", limit)
-            new = replan(warm, plan)
-            used[how, limit] = any("ipopt" in prob._functions for prob in sca._BUILT.values())
-            if limit == 6:
-                assert new.status is SolveStatus.FAILED and "fatrop" in new.detail, (how, new.detail)
-    assert used == {("warm", 6): False, ("warm", 10_000): True, ("cold", 6): False, ("cold", 10_000): True}

@@ -142,7 +142,6 @@ class CfcScaPlanner:
         self._warm_count = 0
         self._sigmas = mission.planner.uncertainty_sigmas  # the margin of the plan being made (see _plan)
         self._solved_sizes: set[tuple[ScaConfig, int]] = set()  # what the search being made solved (see _bisect)
-        self._plan_in_hand = False  # whether a plan flies while the one being made is searched (see _search)
 
     # ---------------------------------------------------------------- helpers
     def problem(self, config: ScaConfig, intervals: int) -> ConvexSubproblem:
@@ -358,11 +357,7 @@ class CfcScaPlanner:
         # the upper end first, widened if the SCA cannot meet it
         horizons = [min(math.ceil(n_hi * grow), n_max) for grow in ((1.0, 1.3, 1.7) if widen else (1.0,))]
         for n in dict.fromkeys(horizons):
-            # IPOPT takes over where fatrop gives up, unless a plan flies while this one is made (a cold replan)
-            # and the subproblem is large (see FALLBACK_MAX_INTERVALS): random-1-0000's cold replans ran IPOPT to
-            # its limit on them, and one came 27 s late
-            robust = not self._plan_in_hand or _cheap_fallback(n)
-            att = _counted(stats, cfg, n, self._probe(req, cfg, n, path_m, n, cfg.max_iterations, True, robust))
+            att = _counted(stats, cfg, n, self._probe(req, cfg, n, path_m, n, cfg.max_iterations, True))
             last = att
             if att.feasible:
                 best, best_n = att, n
@@ -559,8 +554,7 @@ class CfcScaPlanner:
         and acts on the evidence of a first plan only (a five-node flight spent most of its time computing
         evidence for failed cold replans, then on the widened probes of their searches, the largest subproblems).
         When none of its probes collects every node's data, the one least short is ``improved`` if it beats
-        ``previous`` (the plan the loop flies on) as a warm replan must (see :meth:`replan`). As the plan flies on
-        meanwhile, IPOPT takes over none of its probes on a subproblem above :data:`FALLBACK_MAX_INTERVALS`."""
+        ``previous`` (the plan the loop flies on) as a warm replan must (see :meth:`replan`)."""
         return self._plan(req, refine=False, explain=False, previous=previous)
 
     def _plan(self, req: PlanRequest, refine: bool, explain: bool, previous: Plan | None = None) -> Plan:
@@ -602,7 +596,6 @@ class CfcScaPlanner:
         t_start = time.perf_counter()
         cfg = self.coarse
         self._solved_sizes = set()
-        self._plan_in_hand = not refine  # a cold replan in flight (plan_cold): the loop flies a plan meanwhile
         dt = self.mission.planner.slot_s
         path = self.initial(req)
         paper_slots = path.slots
@@ -718,14 +711,7 @@ class CfcScaPlanner:
                 stats,
                 cfg,
                 active,
-                self._warm(
-                    req,
-                    previous,
-                    elapsed,
-                    active,
-                    steps * self.warm_iterations,
-                    robust=active >= keep and _cheap_fallback(active),
-                ),
+                self._warm(req, previous, elapsed, active, steps * self.warm_iterations, robust=active >= keep),
             )
             if att.feasible:
                 return self._result(req, att, SolveStatus.FEASIBLE, t_start, stats, path, k, "warm")
@@ -761,10 +747,8 @@ class CfcScaPlanner:
     ) -> _Attempt:
         """``iterations`` SCA steps at ``active`` intervals from the previous plan shifted by ``elapsed``.
 
-        ``robust=False`` (an attempt to arrive earlier, or a subproblem larger than :data:`FALLBACK_MAX_INTERVALS`)
-        gives up when the structured solver does, instead of falling back to IPOPT: a horizon that is too short
-        should fail fast, and the plan flies on while the next replan tries again (random-1-0016's warm replans on
-        233 intervals took 25–40 s with IPOPT taking over, and came 25–33 s late)."""
+        ``robust=False`` (an attempt to arrive earlier) gives up when the structured solver does, instead of
+        falling back to IPOPT: a horizon that is too short should fail fast."""
         prob = self.problem(self.coarse, active)
         horizon = active * prob.h_s
         # the previous plan as it is; when asked to arrive earlier, its rest compressed onto the horizon
