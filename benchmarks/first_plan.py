@@ -50,7 +50,7 @@ class _Timings:
             t0 = time.process_time()
             init(prob, *args, **kwargs)
             if timings.on:
-                timings.builds["fatrop"].append(time.process_time() - t0)
+                timings.builds[prob.solvers[0]].append(time.process_time() - t0)
 
         def timed_function(prob: sca.ConvexSubproblem, solver: str) -> Any:
             new = solver not in prob._functions
