@@ -10,6 +10,9 @@ from conftest import MISSIONS
 
 from companion.flight.executor import Latency
 from companion.model.mission import Mission
+from companion.planning.plan import Plan
+from companion.planning.planners import Planner
+from companion.planning.scene import PlanRequest
 from sim.evaluation.evaluate import TIMING_FIELDS, fly
 from sim.evaluation.report import evaluate, figures, results_json, table
 
@@ -71,3 +74,30 @@ def test_a_run_flies_the_same_physics_and_radio_as_sitl(tmp_path: Path) -> None:
         "fig10_altitude.png",
     }
     assert all(p.stat().st_size > 10_000 for p in paths)
+
+
+class NeverPlans:
+    """A real planner whose every plan request raises: the flight never gets a first plan."""
+
+    def __init__(self, inner: Planner) -> None:
+        self.inner, self.name = inner, inner.name
+
+    def __getattr__(self, name: str):  # prepare, prepare_replans, wants_truth
+        return getattr(self.inner, name)
+
+    def plan(self, req: PlanRequest) -> Plan:
+        raise RuntimeError("test: no plan")
+
+
+def test_a_flight_that_never_got_a_first_plan_is_reported_and_drawn(tmp_path: Path) -> None:
+    """Its series are empty (the mission never started, the loop's limit ran out in the hold): the table says
+    so and the figures are drawn from the flights that did start (a re-flight of random-1-0018 ended
+    `corridor eval` in an IndexError here)."""
+    mission = Mission.from_file(MISSIONS / "reference.toml")
+    stuck = fly(mission, "cfc-sca-fast", 1, time_limit_s=5.0, latency=Latency.DETERMINISTIC, wrap_planner=NeverPlans)
+    s = stuck.summary
+    assert s["exit"] == "timeout" and not s["completed"] and s["mission_time_s"] is None
+    assert s["planner_errors"] >= 1 and len(stuck.series["t"]) == 0
+    assert "timeout" in table([stuck])
+    paths = figures(mission, [stuck], tmp_path)
+    assert len(paths) == 6 and all(p.stat().st_size > 0 for p in paths)

@@ -112,7 +112,8 @@ def figures(mission: Mission, runs: list[Run], out: Path) -> list[Path]:
     powers = sorted({r.node_power_mw for r in runs})
     out.mkdir(parents=True, exist_ok=True)
     paths = []
-    seed0 = [r for r in runs if r.seed == min(x.seed for x in runs) and r.series]
+    # the first seed's flights that started (one with no first plan has no series: nothing to draw)
+    seed0 = [r for r in runs if r.seed == min(x.seed for x in runs) and len(r.series.get("t", ())) > 0]
 
     def panel(name: str, ylabel: str, values: Any, threshold: float | None = None) -> None:
         fig, axes = plt.subplots(1, len(powers), figsize=(5 * len(powers), 3.6), squeeze=False)
