@@ -384,3 +384,68 @@ def test_a_cold_replan_that_found_nothing_is_not_asked_for_again_at_once(monkeyp
     assert len(colds) >= 3 and len(warms) >= 3 * len(colds)
     assert all(b - a >= retry_s for a, b in itertools.pairwise(colds))
     assert s["replans_adopted"] == 1  # the first plan only, flown to the end
+
+
+def _first_requests(monkeypatch: pytest.MonkeyPatch) -> list[tuple[float, PlanRequest]]:
+    """Every first-plan request the flight loop sends from now on: (loop time s, request)."""
+    from companion.flight import loop as flight_loop
+
+    asked: list[tuple[float, PlanRequest]] = []
+    send = flight_loop.FlightLoop._send
+
+    def spy_send(self, kind, req, previous, now):
+        if kind is RequestKind.FIRST:
+            asked.append((now, req))
+        return send(self, kind, req, previous, now)
+
+    monkeypatch.setattr(flight_loop.FlightLoop, "_send", spy_send)
+    return asked
+
+
+def _velocity_sigma_m_s(req: PlanRequest) -> float:
+    """The largest horizontal velocity σ (m/s) of the request's tracked predictions (independent of the ingest)."""
+    sigmas = [math.sqrt(max(p.track.covariance[3, 3], p.track.covariance[4, 4])) for p in (*req.nodes, *req.jammers)]
+    return max(sigmas)
+
+
+def test_the_first_plan_waits_for_tracks_that_know_their_velocity(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A first plan is flown for minutes on its predictions: it is asked for once every track's velocity σ is
+    within first_plan_sigma_v_m_s (five reports, 2 s into the climb, gave 1.17 m/s; a static node was predicted
+    at 1.8 m/s), and the climb still hides the wait on the reference mission."""
+    from companion.flight import loop as flight_loop
+
+    asked = _first_requests(monkeypatch)
+    mission = Mission.from_file(MISSIONS / "hard-five-nodes.toml")  # nine entities, every kind of motion
+    limit = flight_loop.LoopConfig().first_plan_sigma_v_m_s
+    # the loop's timing, not the plan, is under test: a fast planner, a short flight
+    s = fly(mission, "dwa", mission.seed, latency=Latency.DETERMINISTIC, time_limit_s=20.0).summary
+    assert asked, s["exit"]
+    now, req = asked[0]
+    assert all(hasattr(m, "track") for m in (*req.nodes, *req.jammers))  # every entity reported
+    assert _velocity_sigma_m_s(req) <= limit
+    assert req.t0_s > now  # still asked during the climb, timed for its end
+
+
+def test_the_first_plan_is_not_held_forever_by_tracks_that_never_settle(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Tracks that never reach the velocity σ (noisy reports, an entity never heard): the first plan is asked for
+    first_plan_max_wait_s after it could have been, with a warning, and the mission is flown."""
+    from companion.flight import ingest as flight_ingest
+    from companion.flight import loop as flight_loop
+
+    events: list[str] = []
+    sink = flight_loop.FlightLoop.sink
+
+    def spy_sink(self, what, **values):
+        if what == "event":
+            events.append(values["text"])
+        return sink(self, what, **values)
+
+    monkeypatch.setattr(flight_ingest.Ingest, "velocity_sigma_m_s", lambda self: math.inf)
+    monkeypatch.setattr(flight_loop.FlightLoop, "sink", spy_sink)
+    asked = _first_requests(monkeypatch)
+    mission = reference()
+    s = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC).summary
+    assert_clean_completion(s)
+    wait_s = flight_loop.LoopConfig().first_plan_max_wait_s
+    assert len(asked) == 1 and asked[0][0] >= wait_s
+    assert any(e.startswith(f"first plan asked after {wait_s:.0f} s") for e in events), events

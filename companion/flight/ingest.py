@@ -248,6 +248,17 @@ class Ingest:
         """(N,) bits each node still has to deliver."""
         return np.array([max(n.data_bits - self.bits_received[n.id], 0.0) for n in self.mission.nodes])
 
+    def velocity_sigma_m_s(self) -> float:
+        """The largest horizontal velocity standard deviation (m/s) over every node's and jammer's track; infinite
+        while one has no track yet."""
+        worst = 0.0
+        for key in [f"node/{i}" for i in self.node_ids] + [f"jammer/{i}" for i in self.jammer_ids]:
+            track = self.tracks.get(key)
+            if track is None:
+                return math.inf
+            worst = max(worst, math.sqrt(max(track.covariance[3, 3], track.covariance[4, 4], 0.0)))
+        return worst
+
     def models(self) -> tuple[tuple, tuple]:
         """Motion models of every node and jammer: track predictions, or the mission's
         initial position (static) for an entity not reported yet."""

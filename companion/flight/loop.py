@@ -86,7 +86,8 @@ class LoopConfig:
     request is ``lead_margin`` × the 80th percentile of the last 20 latencies of
     that kind (plus a setpoint period), at least its configured minimum, at most
     ``max_lead_s``. A failed warm replan asks for a cold one, but not within ``cold_retry_s`` of a cold replan
-    that found nothing.
+    that found nothing. The first plan is asked for once every node's and jammer's track knows its velocity
+    to within ``first_plan_sigma_v_m_s`` (m/s), or ``first_plan_max_wait_s`` after it could have been.
     ``tracking_error_m`` / ``tracking_error_m_s``: beyond these position /
     velocity errors between the vehicle and the plan, a replan starts from the
     vehicle's measured state instead of the plan's.
@@ -103,6 +104,8 @@ class LoopConfig:
     setpoint_hz: float = 30.0
     handover_s: float = 0.3
     first_plan_lead_s: float = 2.5
+    first_plan_sigma_v_m_s: float = 0.3
+    first_plan_max_wait_s: float = 20.0
     cold_lead_s: float = 2.5
     cold_retry_s: float = 5.0
     lead_margin: float = 1.5
@@ -129,6 +132,7 @@ class LoopConfig:
             "setpoint_hz",
             "handover_s",
             "first_plan_lead_s",
+            "first_plan_sigma_v_m_s",
             "cold_lead_s",
             "cold_retry_s",
             "max_lead_s",
@@ -138,6 +142,8 @@ class LoopConfig:
                 raise ValueError(f"LoopConfig.{name} must be positive")
         if self.lead_margin < 1.0:
             raise ValueError("LoopConfig.lead_margin must be at least 1")
+        if self.first_plan_max_wait_s < 0.0:
+            raise ValueError("LoopConfig.first_plan_max_wait_s must not be negative")
 
 
 class Vehicle(Protocol):
@@ -274,6 +280,8 @@ class FlightLoop:
         self._next_cold = -math.inf  # no cold replan before (after one that failed)
         self._early: tuple[PlanRequest, Plan] | None = None  # a first plan made during the climb, until FLY
         self._climb_request: PlanRequest | None = None  # the first plan's request, when asked for during the climb
+        self._first_wait_since: float | None = None  # when the first plan could first have been asked (see
+        self._waited_out = False  # _tracks_ready), and whether it was asked before the tracks were ready
         self._climb_since: float | None = None  # since when the vehicle has climbed at MIN_CLIMB_M_S or more
         self.infeasible: str | None = None  # the planner's evidence, when it showed the mission cannot be done
         self._hold_m: np.ndarray | None = None
@@ -587,11 +595,38 @@ class FlightLoop:
         eta_s = self._eta_fly_s(now)
         if eta_s is None:
             return
+        if not self._tracks_ready(now):
+            return
         start = KinematicState.at_rest(self._hold_m if self._resuming else self.mission.uav.start_m)
         self._pending_first = True
         req = self._request(start, now + max(self.lead_s(RequestKind.FIRST), eta_s))
         self._climb_request = req if self.phase is not Phase.FLY else None
         self._send(RequestKind.FIRST, req, None, now)
+
+    def _tracks_ready(self, now: float) -> bool:
+        """Whether the first plan may be asked for: every node's and jammer's track knows its velocity to within
+        ``first_plan_sigma_v_m_s``, or ``first_plan_max_wait_s`` has passed since it could first have been asked.
+        A plan is flown on its predictions for minutes: random-1-0016's first plan was asked 2 s into the climb,
+        on five reports per track (velocity σ 1.17 m/s, a static node predicted at 1.8 m/s), and its first warm
+        replan found it 1158 kbit short. At 2 Hz and 2 m of noise the constant-velocity filter reaches 0.3 m/s in
+        about 7 s (the IMM in 4 s), less than most climbs; at 5 m in 15 s (7 s); at 20 m not in the 20 s wait
+        (its floor there is 0.41 m/s; 0.23 m/s at 2 m)."""
+        if self._first_wait_since is None:
+            self._first_wait_since = now
+        waited_s = now - self._first_wait_since
+        sigma = self.ingest.velocity_sigma_m_s()
+        if sigma <= self.cfg.first_plan_sigma_v_m_s:
+            return True
+        if waited_s < self.cfg.first_plan_max_wait_s:
+            return False
+        if not self._waited_out:
+            self._waited_out = True
+            self.sink(
+                "event",
+                text=f"first plan asked after {waited_s:.0f} s with the tracks' velocity σ at {sigma:.2f} m/s",
+                level="WARN",
+            )
+        return True
 
     def _eta_fly_s(self, now: float) -> float | None:
         """Seconds until the vehicle is likely in the external mode at its hold point, s: the rest of the climb
