@@ -246,15 +246,15 @@ def test_the_first_plan_is_made_during_the_climb_and_flown_on_arrival(monkeypatc
     assert sum(1 for k, *_ in asked if k is RequestKind.FIRST) == 1
 
 
-def _requests(monkeypatch: pytest.MonkeyPatch) -> list[tuple[RequestKind, float]]:
-    """Every request the flight loop sends from now on, (kind, loop time s), in order."""
+def _requests(monkeypatch: pytest.MonkeyPatch) -> list[tuple[RequestKind, float, PlanRequest]]:
+    """Every request the flight loop sends from now on, (kind, loop time s, request), in order."""
     from companion.flight import loop as flight_loop
 
-    asked: list[tuple[RequestKind, float]] = []
+    asked: list[tuple[RequestKind, float, PlanRequest]] = []
     send = flight_loop.FlightLoop._send
 
     def spy_send(self, kind, req, previous, now):
-        asked.append((kind, now))
+        asked.append((kind, now, req))
         return send(self, kind, req, previous, now)
 
     monkeypatch.setattr(flight_loop.FlightLoop, "_send", spy_send)
@@ -332,7 +332,7 @@ def test_a_replan_short_of_data_is_flown_and_a_cold_one_still_tried(monkeypatch:
 
     mission = reference()
     s = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC, wrap_planner=wrap).summary
-    colds = [t for k, t in asked if k is RequestKind.COLD]
+    colds = [t for k, t, _ in asked if k is RequestKind.COLD]
     retry_s = flight_loop.LoopConfig().cold_retry_s
     assert s["completed"], s["exit"]  # the same trajectory, re-sent: flown to the end
     assert s["replans_improved"] >= 10 and s["replans_improved"] == s["replans_adopted"] - 1
@@ -362,7 +362,7 @@ def test_a_replan_complete_again_after_short_ones_is_followed_by_a_cold_one(monk
     s = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC, wrap_planner=wrap).summary
     statuses = planners[0].statuses
     assert statuses[:3] == ["improved"] * 3 and statuses[3] == "feasible", statuses
-    asked = [k for k, _ in requests]
+    asked = [k for k, *_ in requests]
     after = [asked[i + 1] if i + 1 < len(asked) else None for i, k in enumerate(asked) if k is RequestKind.WARM]
     assert after[:4] == [RequestKind.COLD] * 4  # three short, then the first complete one
     if statuses[4] == "feasible":
@@ -378,28 +378,12 @@ def test_a_cold_replan_that_found_nothing_is_not_asked_for_again_at_once(monkeyp
     asked = _requests(monkeypatch)
     mission = reference()
     s = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC, wrap_planner=Stuck).summary
-    colds = [t for k, t in asked if k is RequestKind.COLD]
-    warms = [t for k, t in asked if k is RequestKind.WARM]
+    colds = [t for k, t, _ in asked if k is RequestKind.COLD]
+    warms = [t for k, t, _ in asked if k is RequestKind.WARM]
     retry_s = flight_loop.LoopConfig().cold_retry_s
     assert len(colds) >= 3 and len(warms) >= 3 * len(colds)
     assert all(b - a >= retry_s for a, b in itertools.pairwise(colds))
     assert s["replans_adopted"] == 1  # the first plan only, flown to the end
-
-
-def _first_requests(monkeypatch: pytest.MonkeyPatch) -> list[tuple[float, PlanRequest]]:
-    """Every first-plan request the flight loop sends from now on: (loop time s, request)."""
-    from companion.flight import loop as flight_loop
-
-    asked: list[tuple[float, PlanRequest]] = []
-    send = flight_loop.FlightLoop._send
-
-    def spy_send(self, kind, req, previous, now):
-        if kind is RequestKind.FIRST:
-            asked.append((now, req))
-        return send(self, kind, req, previous, now)
-
-    monkeypatch.setattr(flight_loop.FlightLoop, "_send", spy_send)
-    return asked
 
 
 def _velocity_sigma_m_s(req: PlanRequest) -> float:
@@ -414,11 +398,12 @@ def test_the_first_plan_waits_for_tracks_that_know_their_velocity(monkeypatch: p
     at 1.8 m/s), and the climb still hides the wait on the reference mission."""
     from companion.flight import loop as flight_loop
 
-    asked = _first_requests(monkeypatch)
+    requests = _requests(monkeypatch)
     mission = Mission.from_file(MISSIONS / "hard-five-nodes.toml")  # nine entities, every kind of motion
     limit = flight_loop.LoopConfig().first_plan_sigma_v_m_s
     # the loop's timing, not the plan, is under test: a fast planner, a short flight
     s = fly(mission, "dwa", mission.seed, latency=Latency.DETERMINISTIC, time_limit_s=20.0).summary
+    asked = [(t, r) for k, t, r in requests if k is RequestKind.FIRST]
     assert asked, s["exit"]
     now, req = asked[0]
     assert all(hasattr(m, "track") for m in (*req.nodes, *req.jammers))  # every entity reported
@@ -442,10 +427,11 @@ def test_the_first_plan_is_not_held_forever_by_tracks_that_never_settle(monkeypa
 
     monkeypatch.setattr(flight_ingest.Ingest, "velocity_sigma_m_s", lambda self: math.inf)
     monkeypatch.setattr(flight_loop.FlightLoop, "sink", spy_sink)
-    asked = _first_requests(monkeypatch)
+    requests = _requests(monkeypatch)
     mission = reference()
     s = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC).summary
     assert_clean_completion(s)
+    asked = [t for k, t, _ in requests if k is RequestKind.FIRST]
     wait_s = flight_loop.LoopConfig().first_plan_max_wait_s
-    assert len(asked) == 1 and asked[0][0] >= wait_s
+    assert len(asked) == 1 and asked[0] >= wait_s
     assert any(e.startswith(f"first plan asked after {wait_s:.0f} s") for e in events), events

@@ -607,10 +607,10 @@ class FlightLoop:
         """Whether the first plan may be asked for: every node's and jammer's track knows its velocity to within
         ``first_plan_sigma_v_m_s``, or ``first_plan_max_wait_s`` has passed since it could first have been asked.
         A plan is flown on its predictions for minutes: random-1-0016's first plan was asked 2 s into the climb,
-        on five reports per track (velocity σ 1.17 m/s, a static node predicted at 1.8 m/s), and its first warm
-        replan found it 1158 kbit short. At 2 Hz and 2 m of noise the constant-velocity filter reaches 0.3 m/s in
-        about 7 s (the IMM in 4 s), less than most climbs; at 5 m in 15 s (7 s); at 20 m not in the 20 s wait
-        (its floor there is 0.41 m/s; 0.23 m/s at 2 m)."""
+        on five reports per track (velocity σ 1.17 m/s, a static node predicted at 1.8 m/s); hard-five-nodes'
+        first warm replan found its first plan 421.7 kbit short. At 2 Hz and 2 m of noise the constant-velocity
+        filter reaches 0.3 m/s in about 7 s (the IMM in 4 s), less than most climbs; at 5 m in 15 s (7 s); at
+        20 m not in the 20 s wait (its floor there is 0.41 m/s; 0.23 m/s at 2 m)."""
         if self._first_wait_since is None:
             self._first_wait_since = now
         waited_s = now - self._first_wait_since
