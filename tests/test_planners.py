@@ -9,7 +9,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from checks import expected_data_bits, violations
+from checks import expected_data_bits, expected_rate_bps, violations
 from conftest import MISSIONS, mission_dict
 
 from companion.model.mission import Mission
@@ -115,6 +115,39 @@ def test_oracle_multi_node_plan_meets_every_constraint() -> None:
     plan = make_planner("cfc-sca-fast", mission).plan(PlanRequest.initial(mission, oracle=True))
     assert plan.usable, plan.detail
     assert violations(mission_dict(path), plan.to_json(mission)) == []
+
+
+def test_replans_keep_the_arrival_they_were_given(reference: Mission) -> None:
+    """Warm replans 1.3 s apart on the reference mission, each owed what the flight so far has not collected
+    (checks.py's count), end within one 1 s interval of the first plan's arrival. A horizon of whole intervals
+    ends up to an interval after the arrival it keeps; measured from each plan's own arrival, that rounding piled
+    up (52.1 s after these eight, against the first plan's 51.0 s)."""
+    truth = mission_dict(REFERENCE)
+    planner = make_planner("cfc-sca-fast", reference)
+    req = PlanRequest.initial(reference, oracle=True)
+    plan = planner.plan(req)
+    assert plan.usable, plan.detail
+    h_s = planner.coarse.interval_slots * reference.planner.slot_s
+    owed, flown, since = req.remaining_bits.copy(), plan, 0.0
+    for t in 5.0 + 1.3 * np.arange(8):
+        owed = owed - _collected(truth, flown.to_json(reference), since, float(t))
+        warm = replace(req, start=flown.trajectory.sample(t - flown.t0_s), t0_s=float(t), remaining_bits=owed)
+        flown = planner.replan(warm, flown)
+        assert flown.status is SolveStatus.FEASIBLE, flown.detail
+        since = float(t)
+    assert flown.mission_time_s <= plan.mission_time_s + h_s + 1e-6, (flown.mission_time_s, plan.mission_time_s)
+
+
+def _collected(truth: dict, plan_json: dict, from_s: float, to_s: float) -> np.ndarray:
+    """Bits (N,) a plan JSON collects, per node in the mission's order, over its slots ending in (from_s, to_s]."""
+    t = np.asarray(plan_json["t_s"])[1:]
+    w = np.asarray(plan_json["position_m"])[1:]
+    mask = (t > from_s + 1e-9) & (t <= to_s + 1e-9)
+    got = []
+    for i in range(len(truth["nodes"])):
+        rate = expected_rate_bps(truth, i, w[mask], t[mask])
+        got.append(float(np.sum(np.where(rate >= truth["radio"]["min_rate_bps"], rate, 0.0)) * plan_json["slot_s"]))
+    return np.array(got)
 
 
 def test_impossible_mission_fails_and_is_not_usable(reference: Mission) -> None:

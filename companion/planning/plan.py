@@ -74,6 +74,9 @@ class Plan:
     margin_dropped: bool = False  # planned without the mission's uncertainty margin: none existed with it
     probes: tuple[tuple[int, int, bool], ...] = field(default=())  # (slots, slots per interval, verified)
     kinematic_limit_s: float | None = None  # the obstacle-aware fastest flight from a start at rest
+    #: the arrival (mission time, s) its warm replans keep: the arrival of the plan it kept when its horizon was
+    #: only rounded up to whole intervals (see :attr:`target_arrival_s`); None: its own arrival
+    kept_arrival_s: float | None = None
 
     @property
     def usable(self) -> bool:
@@ -84,6 +87,15 @@ class Plan:
     @property
     def mission_time_s(self) -> float:
         return self.t0_s + self.trajectory.duration_s
+
+    @property
+    def target_arrival_s(self) -> float:
+        """The arrival (mission time, s) a warm replan of this plan keeps: its own, or the earlier one it kept
+        (``kept_arrival_s``). A horizon of whole intervals ends up to one interval after the arrival it keeps;
+        measured from the plan's own arrival, each replan would push the arrival back by that rounding."""
+        if self.kept_arrival_s is None:
+            return self.mission_time_s
+        return min(self.kept_arrival_s, self.mission_time_s)
 
     def to_json(self, mission: Mission) -> dict[str, Any]:
         tr = self.trajectory

@@ -694,8 +694,10 @@ class CfcScaPlanner:
         self._sigmas = 0.0 if previous.margin_dropped else self.mission.planner.uncertainty_sigmas  # see _plan
         cfg = self.coarse
         elapsed = req.t0_s - previous.t0_s
-        remaining_s = previous.trajectory.duration_s - elapsed
-        keep = max(1, intervals_for(max(remaining_s, 0.0), self.mission, cfg))
+        # the arrival kept across replans, not the previous plan's own: a horizon of whole intervals ends up to an
+        # interval after it, and measured from there each replan would push the arrival back by that rounding
+        arrival_s = previous.target_arrival_s
+        keep = max(1, intervals_for(max(arrival_s - req.t0_s, 0.0), self.mission, cfg))
         self._warm_count += 1
         # keep the arrival; every SHORTEN_EVERY-th replan first tries one interval less (the arrival may
         # move earlier); one more interval with two SCA steps if keeping it does not verify, then WARM_STRETCH
@@ -714,7 +716,8 @@ class CfcScaPlanner:
                 self._warm(req, previous, elapsed, active, steps * self.warm_iterations, robust=active >= keep),
             )
             if att.feasible:
-                return self._result(req, att, SolveStatus.FEASIBLE, t_start, stats, path, k, "warm")
+                plan = self._result(req, att, SolveStatus.FEASIBLE, t_start, stats, path, k, "warm")
+                return replace(plan, kept_arrival_s=arrival_s) if active == keep else plan
         assert att is not None
         improved = self._improved(req, previous, stats, t_start, path, k, "warm")
         if improved is not None:
