@@ -14,7 +14,15 @@ from conftest import MISSIONS, mission_dict
 
 from companion.model.mission import Mission
 from companion.planning.kinematic import kinematic_limit
-from companion.planning.planners import IMPROVEMENT, PLANNERS, Planner, cold_replan, fallback, make_planner
+from companion.planning.planners import (
+    IMPROVEMENT,
+    LONG_GRID_AFTER_S,
+    PLANNERS,
+    Planner,
+    cold_replan,
+    fallback,
+    make_planner,
+)
 from companion.planning.sca import SolveStatus
 from companion.planning.scene import PlanRequest
 
@@ -138,18 +146,6 @@ def test_replans_keep_the_arrival_they_were_given(reference: Mission) -> None:
     assert flown.mission_time_s <= plan.mission_time_s + h_s + 1e-6, (flown.mission_time_s, plan.mission_time_s)
 
 
-def _collected(truth: dict, plan_json: dict, from_s: float, to_s: float) -> np.ndarray:
-    """Bits (N,) a plan JSON collects, per node in the mission's order, over its slots ending in (from_s, to_s]."""
-    t = np.asarray(plan_json["t_s"])[1:]
-    w = np.asarray(plan_json["position_m"])[1:]
-    mask = (t > from_s + 1e-9) & (t <= to_s + 1e-9)
-    got = []
-    for i in range(len(truth["nodes"])):
-        rate = expected_rate_bps(truth, i, w[mask], t[mask])
-        got.append(float(np.sum(np.where(rate >= truth["radio"]["min_rate_bps"], rate, 0.0)) * plan_json["slot_s"]))
-    return np.array(got)
-
-
 def test_impossible_mission_fails_and_is_not_usable(reference: Mission) -> None:
     # a node too weak to ever clear the threshold near its jammers
     mission = reference.with_node_power(1e-4)
@@ -175,14 +171,16 @@ def test_the_sca_reference_and_guess_are_held_in_the_geofence_and_altitude_band(
     assert np.isclose(ref[:, 0].max(), prob.box_hi_m[0])  # held at the box's edge, not dropped: the shape stays
 
 
+@pytest.mark.parametrize("grid", ["coarse", "long"])
 def test_the_coarse_grid_keeps_its_check_points_in_by_what_a_trajectory_bulges_between_them(
-    reference: Mission,
+    reference: Mission, grid: str
 ) -> None:
     """Between two check points Δ apart a trajectory with |a| ≤ a_max strays at most a_max·Δ²/8 past their chord:
     the coarse grid's box must sit that far inside the geofence and the altitude band, or a plan that rides the
-    fence is refused on the slot grid (random-1-0000: "warm replan not verified: leaves the geofence")."""
+    fence is refused on the slot grid (random-1-0000: "warm replan not verified: leaves the geofence"). The long
+    grid's check points are twice as far apart."""
     planner = make_planner("cfc-sca-fast", reference)
-    prob = planner.problem(planner.coarse, 20)
+    prob = planner.problem(getattr(planner, grid), 20)
     spacing_s = prob.h_s / prob.points_per_interval
     bulge_m = reference.uav.max_accel_m_s2 * spacing_s**2 / 8.0
     (x0, y0), (x1, y1) = reference.uav.geofence_m
@@ -366,3 +364,77 @@ def test_the_longest_horizon_lands_on_a_ladder_size_only_where_that_gives_up_lit
     got = {left_s: _longest(replace(req, max_duration_s=left_s), FAST_GRID) for left_s in (300.0, 40.0, 165.0, 220.5)}
     assert got == {300.0: 297, 40.0: 40, 165.0: 163, 220.5: 220}
     assert 297 in ladder_sizes(297) and 401 in ladder_sizes(300) and 0.01 < LONGEST_SLACK < 0.075
+
+
+def test_long_missions_are_planned_on_the_long_grid_where_their_seeds_are_long(reference: Mission) -> None:
+    """The grid of a cold plan follows its shorter seed capped by the time left (LONG_GRID_AFTER_S): the
+    reference mission (direct seed 61 s) and multi-node (Algorithm 1's path 237 s, the direct one 127 s) on the
+    1 s grid; hard-five-nodes (199 s) on the 2 s one, but not with less than LONG_GRID_AFTER_S left."""
+    five = Mission.from_file(MISSIONS / "hard-five-nodes.toml")
+    multi = Mission.from_file(MISSIONS / "multi-node.toml")
+    for mission, expected in ((reference, "coarse"), (multi, "coarse"), (five, "long")):
+        planner = make_planner("cfc-sca-fast", mission)
+        req = PlanRequest.initial(mission)
+        assert planner.cold_grid(req) is getattr(planner, expected), mission.name
+    planner = make_planner("cfc-sca-fast", five)
+    short = replace(PlanRequest.initial(five), max_duration_s=0.9 * LONG_GRID_AFTER_S)
+    assert planner.cold_grid(short) is planner.coarse
+    assert planner.long.interval_slots == 2 * planner.coarse.interval_slots
+    # the paper's protocol keeps its grid
+    paper = make_planner("cfc-sca-paper", five)
+    assert paper.cold_grid(PlanRequest.initial(five)) is paper.coarse
+
+
+@pytest.mark.slow
+def test_a_long_plan_and_its_warm_replans_on_the_long_grid_meet_every_constraint_and_keep_the_arrival() -> None:
+    """multi-node with three times its data (a plan of minutes, no random walk: checks.py moves every entity
+    itself): planned on the 2 s grid, and a warm replan from it 10 s on stays on that grid; both checked by the
+    independent code of checks.py, the data by its own channel model. Then replans every second keep the
+    arrival."""
+    truth = mission_dict(MISSIONS / "multi-node.toml")
+    for node in truth["nodes"]:
+        node["data_bits"] *= 3.0
+    mission = Mission.from_dict(truth, "multi-node ×3 data")
+    planner = make_planner("cfc-sca-fast", mission)
+    req = PlanRequest.initial(mission, oracle=True)
+    assert planner.cold_grid(req) is planner.long
+    plan = planner.plan(req)
+    assert plan.usable, plan.detail
+    assert plan.grid_slots == planner.long.interval_slots
+    data = plan.to_json(mission)
+    assert violations(truth, data) == []
+    got = expected_data_bits(truth, data)
+    assert all(got[n["id"]] >= n["data_bits"] * (1 - 1e-6) for n in truth["nodes"]), got
+    assert {p["grid_s"] for p in data["search"]} == {2.0}
+    t = 10.0
+    warm_req = replace(req, start=plan.trajectory.sample(t), t0_s=t)
+    new = planner.replan(warm_req, plan)
+    assert new.usable, new.detail
+    assert new.grid_slots == planner.long.interval_slots and new.t0_s == t
+    bad = [v for v in violations(truth, new.to_json(mission)) if "start" not in v]
+    assert [v for v in bad if not v.startswith("node")] == []
+    # replans every second from 10 s on, each owed what the flight so far has not collected (checks.py's count),
+    # keep the arrival to within one 2 s interval: a horizon measured from each plan's own rounded-up arrival
+    # would move it a second later every replan (146 s against the first plan's 142 s over these seven)
+    h_s = planner.long.interval_slots * mission.planner.slot_s
+    owed, flown, since = np.array([n["data_bits"] for n in truth["nodes"]]), plan, 0.0
+    for t in np.arange(10.0, 17.0):
+        owed = owed - _collected(truth, flown.to_json(mission), since, float(t))
+        flown = planner.replan(
+            replace(req, start=flown.trajectory.sample(t - flown.t0_s), t0_s=t, remaining_bits=owed), flown
+        )
+        assert flown.status is SolveStatus.FEASIBLE, flown.detail
+        since = float(t)
+    assert flown.mission_time_s <= plan.mission_time_s + h_s + 1e-6, (flown.mission_time_s, plan.mission_time_s)
+
+
+def _collected(truth: dict, plan_json: dict, from_s: float, to_s: float) -> np.ndarray:
+    """Bits (per node, in the mission's order) a plan JSON collects over its slots ending in (from_s, to_s]."""
+    t = np.asarray(plan_json["t_s"])[1:]
+    w = np.asarray(plan_json["position_m"])[1:]
+    mask = (t > from_s + 1e-9) & (t <= to_s + 1e-9)
+    got = []
+    for i in range(len(truth["nodes"])):
+        rate = expected_rate_bps(truth, i, w[mask], t[mask])
+        got.append(float(np.sum(np.where(rate >= truth["radio"]["min_rate_bps"], rate, 0.0)) * plan_json["slot_s"]))
+    return np.array(got)

@@ -74,6 +74,7 @@ class Plan:
     margin_dropped: bool = False  # planned without the mission's uncertainty margin: none existed with it
     probes: tuple[tuple[int, int, bool], ...] = field(default=())  # (slots, slots per interval, verified)
     kinematic_limit_s: float | None = None  # the obstacle-aware fastest flight from a start at rest
+    grid_slots: int | None = None  # slots per interval of the SCA grid it was made on (None: not an SCA plan)
     #: the arrival (mission time, s) its warm replans keep: the arrival of the plan it kept when its horizon was
     #: only rounded up to whole intervals (see :attr:`target_arrival_s`); None: its own arrival
     kept_arrival_s: float | None = None

@@ -77,6 +77,12 @@ REUSE_RATIO = 1.8
 FALLBACK_MAX_INTERVALS = 90
 #: The share of the time left a cold plan's longest horizon may give up to land on a ladder size (see _longest).
 LONGEST_SLACK = 0.02
+#: A cold plan whose shorter seed (the direct path, or the initial path) is longer than this (s), capped by the time
+#: the flight has left, is searched on the planner's long grid (:data:`LONG_GRID`), and its warm replans stay on it.
+#: Half the intervals: five-node random missions' subproblems had 163–297 one-second intervals, where fatrop gives up
+#: more often and IPOPT takes over for 10–30 s a solve; their flights' replans came back too late to be flown. The
+#: reference mission (direct seed 61 s), multi-node (127 s) and the one-node hard missions stay on the 1 s grid.
+LONG_GRID_AFTER_S = 150.0
 
 
 class PlannerError(RuntimeError):
@@ -114,7 +120,8 @@ class _Attempt:
 class CfcScaPlanner:
     """CFC initial path → obstacle correction → SCA, with a minimum-time search.
 
-    ``coarse`` is the grid the search runs on; ``fine`` (optional) re-solves the
+    ``coarse`` is the grid the search runs on; ``long`` (optional) a coarser one for plans expected to be longer
+    than :data:`LONG_GRID_AFTER_S`, kept by their warm replans; ``fine`` (optional) re-solves the
     best coarse plan on a finer grid and searches the last coarse interval slot
     by slot (coarse-to-fine), which is how ``cfc-sca`` reaches the paper's grid
     without a slot-grid bisection.
@@ -130,10 +137,12 @@ class CfcScaPlanner:
         initial: Callable[[PlanRequest], InitialPath] | None = None,
         wants_truth: bool = False,
         fixed_horizon: bool = False,
+        long: ScaConfig | None = None,
     ) -> None:
         self.name = name
         self.mission = mission
         self.coarse = coarse
+        self.long = long  # the grid of long plans (see LONG_GRID_AFTER_S); None: always ``coarse``
         self.fine = fine
         self.warm_iterations = warm_iterations
         self.initial = initial or cfc_initial_path
@@ -148,6 +157,24 @@ class CfcScaPlanner:
         """A built subproblem with at least ``intervals`` intervals (see :func:`sca.subproblem`)."""
         return subproblem(self.mission, intervals, config)
 
+    def cold_grid(self, req: PlanRequest, path: InitialPath | None = None) -> ScaConfig:
+        """The grid a cold plan from ``req`` is searched on: ``long`` when the shorter seed (the initial path
+        ``path``, computed when not given, and for Algorithm 1's planners the direct path), capped by the time the
+        flight has left, is longer than :data:`LONG_GRID_AFTER_S`; else ``coarse``."""
+        if self.long is None or self.fixed_horizon:
+            return self.coarse
+        dt = self.mission.planner.slot_s
+        expected_s = min((path or self.initial(req)).slots * dt, req.max_duration_s)
+        if expected_s > LONG_GRID_AFTER_S and self.initial is cfc_initial_path:
+            expected_s = min(expected_s, correct(direct_initial_path(req), req).slots * dt)
+        return self.long if expected_s > LONG_GRID_AFTER_S else self.coarse
+
+    def grid_of(self, plan: Plan) -> ScaConfig:
+        """The grid ``plan`` was made on (its warm replans stay on it): ``long`` or ``coarse``."""
+        if self.long is not None and plan.grid_slots == self.long.interval_slots:
+            return self.long
+        return self.coarse
+
     def prepare(self, req: PlanRequest) -> float:
         """Build the subproblem a cold plan from ``req`` needs; returns the seconds spent.
 
@@ -159,19 +186,21 @@ class CfcScaPlanner:
         computation but takes seconds, so the companion does it before flight.
         """
         t0 = time.perf_counter()
-        top = n_hi = self._upper_end(req, self.initial(req), self.coarse)
-        direct = None if self.fixed_horizon else self._direct_seed(req, self.coarse)
+        path = self.initial(req)
+        cfg = self.cold_grid(req, path)
+        top = n_hi = self._upper_end(req, path, cfg)
+        direct = None if self.fixed_horizon else self._direct_seed(req, cfg)
         # where a search that finds nothing near the fastest path starts: the shorter seed (see _seeded_search)
-        self.problem(self.coarse, min(n_hi, direct[0]) if direct is not None else n_hi)
+        self.problem(cfg, min(n_hi, direct[0]) if direct is not None else n_hi)
         if _at_rest(req) and not self.fixed_horizon:  # the seed of the search from a start at rest (seconds of IPOPT)
             limit = kinematic_limit(self.mission, req.start.position_m)
             # the seed's probes, the search below it and the first horizon above it (see _kinematic_seed and
             # _gallop); the sizes of the horizons beyond are built only if the search gets there
-            top = min(top, math.ceil((intervals_for(limit.time_s, self.mission, self.coarse) + 1) * GALLOP[0]))
+            top = min(top, math.ceil((intervals_for(limit.time_s, self.mission, cfg) + 1) * GALLOP[0]))
         # every ladder size up to there: the probes and the replans use them, and building one costs more than a
         # solve (built here, before flight, they are off the first plan's critical path)
         for size in ladder_sizes(top):
-            self.problem(self.coarse, size)
+            self.problem(cfg, size)
         return time.perf_counter() - t0
 
     def prepare_replans(self, plan: Plan) -> float:
@@ -181,8 +210,9 @@ class CfcScaPlanner:
         before flight (the first plan is known by then).
         """
         t0 = time.perf_counter()
-        for size in ladder_sizes(intervals_for(plan.trajectory.duration_s, self.mission, self.coarse)):
-            self.problem(self.coarse, size)
+        cfg = self.grid_of(plan)
+        for size in ladder_sizes(intervals_for(plan.trajectory.duration_s, self.mission, cfg)):
+            self.problem(cfg, size)
         return time.perf_counter() - t0
 
     def _subproblem(self, req: PlanRequest, prob: ConvexSubproblem, active: int, ref: np.ndarray) -> Subproblem:
@@ -542,6 +572,7 @@ class CfcScaPlanner:
             margin_dropped=self._sigmas < self.mission.planner.uncertainty_sigmas and _uncertain(req),
             probes=tuple(stats["probes"]),
             kinematic_limit_s=stats.get("kinematic_limit_s"),
+            grid_slots=stats.get("grid_slots"),
         )
 
     # ------------------------------------------------------------------- API
@@ -594,12 +625,12 @@ class CfcScaPlanner:
         """The cold plan at the current margin; ``explain``: a failure carries the feasibility evidence;
         ``previous``: the plan flown on if this one fails (see :meth:`_improved`)."""
         t_start = time.perf_counter()
-        cfg = self.coarse
         self._solved_sizes = set()
         dt = self.mission.planner.slot_s
         path = self.initial(req)
+        cfg = self.cold_grid(req, path)
         paper_slots = path.slots
-        stats: dict = {"iterations": 0, "probes": []}
+        stats: dict = {"iterations": 0, "probes": [], "grid_slots": cfg.interval_slots}
         n_hi = self._upper_end(req, path, cfg)
         n_lo = max(0, math.floor(remaining_lower_bound_s(req) / (cfg.interval_slots * dt)) - 1)
         seeded = None if self.fixed_horizon else self._kinematic_seed(req, cfg, n_hi, stats)
@@ -692,10 +723,11 @@ class CfcScaPlanner:
         """
         t_start = time.perf_counter()
         self._sigmas = 0.0 if previous.margin_dropped else self.mission.planner.uncertainty_sigmas  # see _plan
-        cfg = self.coarse
+        cfg = self.grid_of(previous)
         elapsed = req.t0_s - previous.t0_s
         # the arrival kept across replans, not the previous plan's own: a horizon of whole intervals ends up to an
-        # interval after it, and measured from there each replan would push the arrival back by that rounding
+        # interval after it, and measured from there each replan would push the arrival back (by about a second a
+        # replan on 2 s intervals replanned every second; hard-five-nodes ended 315 m short of the end at the limit)
         arrival_s = previous.target_arrival_s
         keep = max(1, intervals_for(max(arrival_s - req.t0_s, 0.0), self.mission, cfg))
         self._warm_count += 1
@@ -705,7 +737,7 @@ class CfcScaPlanner:
         # solving, 3 with the stretch)
         longer = keep + max(2, math.ceil(WARM_STRETCH * keep))
         earlier = [(keep - 1, 1)] if keep > 1 and self._warm_count % SHORTEN_EVERY == 0 else []
-        stats: dict = {"iterations": 0, "probes": []}
+        stats: dict = {"iterations": 0, "probes": [], "grid_slots": cfg.interval_slots}
         att: _Attempt | None = None
         path, k = previous.initial_path_m, previous.paper_slots
         for active, steps in [*earlier, (keep, 1), (keep + 1, 2), (longer, 3)]:  # (intervals, × warm_iterations)
@@ -713,7 +745,7 @@ class CfcScaPlanner:
                 stats,
                 cfg,
                 active,
-                self._warm(req, previous, elapsed, active, steps * self.warm_iterations, robust=active >= keep),
+                self._warm(req, previous, elapsed, cfg, active, steps * self.warm_iterations, robust=active >= keep),
             )
             if att.feasible:
                 plan = self._result(req, att, SolveStatus.FEASIBLE, t_start, stats, path, k, "warm")
@@ -746,13 +778,21 @@ class CfcScaPlanner:
         return self._result(req, closest, SolveStatus.IMPROVED, t_start, stats, path, k, detail)
 
     def _warm(
-        self, req: PlanRequest, previous: Plan, elapsed: float, active: int, iterations: int, robust: bool = True
+        self,
+        req: PlanRequest,
+        previous: Plan,
+        elapsed: float,
+        cfg: ScaConfig,
+        active: int,
+        iterations: int,
+        robust: bool = True,
     ) -> _Attempt:
-        """``iterations`` SCA steps at ``active`` intervals from the previous plan shifted by ``elapsed``.
+        """``iterations`` SCA steps at ``active`` intervals of grid ``cfg`` from the previous plan shifted by
+        ``elapsed``.
 
         ``robust=False`` (an attempt to arrive earlier) gives up when the structured solver does, instead of
         falling back to IPOPT: a horizon that is too short should fail fast."""
-        prob = self.problem(self.coarse, active)
+        prob = self.problem(cfg, active)
         horizon = active * prob.h_s
         # the previous plan as it is; when asked to arrive earlier, its rest compressed onto the horizon
         factor = max(1.0, (previous.trajectory.duration_s - elapsed) / horizon)
@@ -929,6 +969,22 @@ FAST_GRID = ScaConfig(
     data_margin=0.02,
     max_iterations=8,
 )
+#: The long grid (see LONG_GRID_AFTER_S): 2 s intervals, checked at ends and midpoints, 1 s apart. The same
+#: margins for h = 2 s: speed a·h/16 = 0.63 m/s, sagitta a·(h/2)²/8 = 0.63 m; an obstacle's circle of the least
+#: radius the random missions draw with the safety distance (25 m) lies up to 3.4 m inside a 25 m chord between check
+#: points at full speed (0.8 m for 12.5 m on the 1 s grid), 4.0 m with the sagitta; the rate and data sums on half
+#: as many points. The plans are verified on the slot grid all the same: a margin only spares failed checks.
+LONG_GRID = ScaConfig(
+    interval_slots=20,
+    midpoints=True,
+    speed_margin_m_s=0.7,
+    obstacle_margin_m=4.0,
+    altitude_margin_m=0.7,
+    fence_margin_m=0.7,
+    rate_margin=0.05,
+    data_margin=0.04,
+    max_iterations=8,
+)
 #: The paper's grid: one interval per slot, every slot checked, no margins needed.
 PAPER_GRID = ScaConfig(interval_slots=1, midpoints=False, max_iterations=4)
 
@@ -938,15 +994,15 @@ def make_planner(name: PlannerKind | str, mission: Mission) -> Planner:
     kind = PlannerKind.parse(name)
     label = kind.value
     if kind is PlannerKind.CFC_SCA:
-        return CfcScaPlanner(mission, label, FAST_GRID, PAPER_GRID)
+        return CfcScaPlanner(mission, label, FAST_GRID, PAPER_GRID, long=LONG_GRID)
     if kind is PlannerKind.CFC_SCA_FAST:
-        return CfcScaPlanner(mission, label, FAST_GRID)
+        return CfcScaPlanner(mission, label, FAST_GRID, long=LONG_GRID)
     if kind is PlannerKind.ORACLE:
-        return CfcScaPlanner(mission, label, FAST_GRID, PAPER_GRID, wants_truth=True)
+        return CfcScaPlanner(mission, label, FAST_GRID, PAPER_GRID, wants_truth=True, long=LONG_GRID)
     if kind is PlannerKind.ASTAR_SCA:
         from companion.planning.astar import astar_initial_path
 
-        return CfcScaPlanner(mission, label, FAST_GRID, initial=astar_initial_path)
+        return CfcScaPlanner(mission, label, FAST_GRID, initial=astar_initial_path, long=LONG_GRID)
     if kind is PlannerKind.CFC_SCA_PAPER:
         return CfcScaPlanner(mission, label, FAST_GRID, fixed_horizon=True)
     if kind is PlannerKind.ASTAR_SCA_PAPER:
@@ -958,4 +1014,13 @@ def make_planner(name: PlannerKind | str, mission: Mission) -> Planner:
     return DwaPlanner(mission, label)
 
 
-__all__ = ["PLANNERS", "CfcScaPlanner", "Planner", "PlannerError", "PlannerKind", "fallback", "make_planner"]
+__all__ = [
+    "LONG_GRID",
+    "PLANNERS",
+    "CfcScaPlanner",
+    "Planner",
+    "PlannerError",
+    "PlannerKind",
+    "fallback",
+    "make_planner",
+]
