@@ -18,12 +18,14 @@ from companion.planning.planners import (
     IMPROVEMENT,
     LONG_GRID_AFTER_S,
     PLANNERS,
+    SHORTEN_EVERY,
+    SHORTEN_EVERY_MAX,
     Planner,
     cold_replan,
     fallback,
     make_planner,
 )
-from companion.planning.sca import SolveStatus
+from companion.planning.sca import SolveStatus, intervals_for
 from companion.planning.scene import PlanRequest
 
 REFERENCE = MISSIONS / "reference.toml"
@@ -144,6 +146,38 @@ def test_replans_keep_the_arrival_they_were_given(reference: Mission) -> None:
         assert flown.status is SolveStatus.FEASIBLE, flown.detail
         since = float(t)
     assert flown.mission_time_s <= plan.mission_time_s + h_s + 1e-6, (flown.mission_time_s, plan.mission_time_s)
+
+
+def test_tries_to_arrive_earlier_back_off_after_each_that_fails(reference: Mission) -> None:
+    """Sixteen warm replans 1 s apart on the reference mission: the ones that first try an interval less (a probe
+    shorter than the next) come at replans 5, then after gaps that double after each try that does not verify
+    and return to 5 after one that does; and at least one does not verify here, so the doubling is exercised
+    (every fifth replan tried, nine of them failing, before)."""
+    truth = mission_dict(REFERENCE)
+    planner = make_planner("cfc-sca-fast", reference)
+    req = PlanRequest.initial(reference, oracle=True)
+    plan = planner.plan(req)
+    assert plan.usable, plan.detail
+    grid = planner.grid_of(plan)
+    owed, flown, since = req.remaining_bits.copy(), plan, 0.0
+    tried: dict[int, bool] = {}  # replan number → whether its earlier try verified
+    for count, t in enumerate(3.0 + np.arange(16), start=1):
+        owed = owed - _collected(truth, flown.to_json(reference), since, float(t))
+        warm = replace(req, start=flown.trajectory.sample(t - flown.t0_s), t0_s=float(t), remaining_bits=owed)
+        keep = intervals_for(flown.target_arrival_s - float(t), reference, grid)  # what the replan keeps
+        flown = planner.replan(warm, flown)
+        assert flown.usable, flown.detail
+        slots, _, verified = flown.probes[0]
+        if slots < keep * grid.interval_slots:
+            tried[count] = bool(verified)
+        since = float(t)
+    expected, gap, at = [], SHORTEN_EVERY, SHORTEN_EVERY
+    while at <= 16:
+        expected.append(at)
+        gap = SHORTEN_EVERY if tried.get(at, True) else min(2 * gap, SHORTEN_EVERY_MAX)
+        at += gap
+    assert list(tried) == expected, (tried, expected)
+    assert not all(tried.values()), tried
 
 
 def test_impossible_mission_fails_and_is_not_usable(reference: Mission) -> None:

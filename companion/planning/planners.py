@@ -53,8 +53,12 @@ log = logging.getLogger(__name__)
 #: A warm replan that verifies neither at the previous arrival nor one interval later tries this much later
 #: (× the remaining intervals) before the flight loop falls back on a cold replan.
 WARM_STRETCH = 0.1
-#: Every this many warm replans, one first tries to arrive one interval earlier.
+#: Every this many warm replans, one first tries to arrive one interval earlier; after each such try that does not
+#: verify, the gap to the next doubles, up to :data:`SHORTEN_EVERY_MAX` (a try that fails costs up to eight times a
+#: replan that keeps the arrival: on the reference mission all nine failed, and they and the IPOPT take-overs after
+#: them made the p95 of its warm replans); one that verifies brings the gap back to ``SHORTEN_EVERY``.
 SHORTEN_EVERY = 5
+SHORTEN_EVERY_MAX = 40
 #: How far ahead a failed plan looks for evidence that the mission cannot be done: the companion's default time
 #: limit, not the time a flight has left (``PlanRequest.max_duration_s``). The evidence is on the predicted
 #: motion, and a shorter look on a constant-velocity extrapolation showed a node short of data that the flight
@@ -149,6 +153,8 @@ class CfcScaPlanner:
         self.wants_truth = wants_truth  # the oracle: the caller gives it the true motion
         self.fixed_horizon = fixed_horizon  # the paper's protocol: K from the initial path, no time search
         self._warm_count = 0
+        self._next_earlier = SHORTEN_EVERY  # the warm replan (its count) that next tries to arrive earlier
+        self._earlier_gap = SHORTEN_EVERY
         self._sigmas = mission.planner.uncertainty_sigmas  # the margin of the plan being made (see _plan)
         self._solved_sizes: set[tuple[ScaConfig, int]] = set()  # what the search being made solved (see _bisect)
 
@@ -731,12 +737,12 @@ class CfcScaPlanner:
         arrival_s = previous.target_arrival_s
         keep = max(1, intervals_for(max(arrival_s - req.t0_s, 0.0), self.mission, cfg))
         self._warm_count += 1
-        # keep the arrival; every SHORTEN_EVERY-th replan first tries one interval less (the arrival may
-        # move earlier); one more interval with two SCA steps if keeping it does not verify, then WARM_STRETCH
+        # keep the arrival; now and then (see SHORTEN_EVERY) a replan first tries one interval less (the arrival
+        # may move earlier); one more interval with two SCA steps if keeping it does not verify, then WARM_STRETCH
         # later with three (hard-five-nodes: 17 warm replans fell back on a cold one, each tens of seconds of
         # solving, 3 with the stretch)
         longer = keep + max(2, math.ceil(WARM_STRETCH * keep))
-        earlier = [(keep - 1, 1)] if keep > 1 and self._warm_count % SHORTEN_EVERY == 0 else []
+        earlier = [(keep - 1, 1)] if keep > 1 and self._warm_count >= self._next_earlier else []
         stats: dict = {"iterations": 0, "probes": [], "grid_slots": cfg.interval_slots}
         att: _Attempt | None = None
         path, k = previous.initial_path_m, previous.paper_slots
@@ -747,6 +753,9 @@ class CfcScaPlanner:
                 active,
                 self._warm(req, previous, elapsed, cfg, active, steps * self.warm_iterations, robust=active >= keep),
             )
+            if earlier and active == keep - 1:
+                self._earlier_gap = SHORTEN_EVERY if att.feasible else min(2 * self._earlier_gap, SHORTEN_EVERY_MAX)
+                self._next_earlier = self._warm_count + self._earlier_gap
             if att.feasible:
                 plan = self._result(req, att, SolveStatus.FEASIBLE, t_start, stats, path, k, "warm")
                 return replace(plan, kept_arrival_s=arrival_s) if active == keep else plan
