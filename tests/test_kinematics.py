@@ -38,6 +38,20 @@ def test_rollout_matches_closed_form_constant_jerk() -> None:
     np.testing.assert_allclose(s.velocity_m_s, v, atol=1e-9)
 
 
+def test_rollout_equals_step_after_step_for_varying_jerks() -> None:
+    """The running-sum rollout against :func:`step` applied slot after slot, for jerks that change every slot."""
+    rng = np.random.default_rng(7)
+    jerks = rng.normal(0.0, 5.0, (600, 3))
+    state = KinematicState(rng.normal(0.0, 100.0, 3), rng.normal(0.0, 10.0, 3), rng.normal(0.0, 2.0, 3))
+    traj = rollout(state, jerks, 0.1)
+    assert traj.slots == 600 and traj.position_m.shape == (601, 3)
+    for k, jerk in enumerate(jerks, start=1):
+        state = step(state, jerk, 0.1)
+        np.testing.assert_allclose(traj.position_m[k], state.position_m, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(traj.velocity_m_s[k], state.velocity_m_s, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(traj.acceleration_m_s2[k], state.acceleration_m_s2, rtol=1e-12, atol=1e-12)
+
+
 def test_transition_matrix_equals_step() -> None:
     a_mat, b_vec = transition(0.3)
     state = KinematicState(np.array([1.0, 2.0, 3.0]), np.array([0.1, 0.2, 0.3]), np.array([-1.0, 0.0, 1.0]))

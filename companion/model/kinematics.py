@@ -36,8 +36,10 @@ def transition(dt_s: float) -> tuple[np.ndarray, np.ndarray]:
     return a, b
 
 
-def step(state: KinematicState, jerk_m_s3: np.ndarray, dt_s: float) -> KinematicState:
-    """Advance the state by dt under constant jerk (3,) m/s³ (paper eqs. 12–14)."""
+def step(state: KinematicState, jerk_m_s3: np.ndarray, dt_s: float | np.ndarray) -> KinematicState:
+    """Advance the state by dt under constant jerk (3,) m/s³ (paper eqs. 12–14).
+
+    Also for many states at once: (T, 3) arrays in the state and the jerk, and dt (T, 1)."""
     j = np.asarray(jerk_m_s3, dtype=float)
     p, v, a = state.position_m, state.velocity_m_s, state.acceleration_m_s2
     return KinematicState(
@@ -86,19 +88,39 @@ class Trajectory:
         k = min(int(t_s / dt), self.slots - 1)
         return step(self.state(k), self.jerk_m_s3[k], t_s - self.t_s[k])
 
+    def sample_many(self, t_s: np.ndarray) -> KinematicState:
+        """:meth:`sample` at each of the times (T,) s from the start, clamped to [0, duration]: a state whose
+        position, velocity and acceleration are (T, 3) each (ENU), exact (:func:`step` from each time's slot)."""
+        t = np.clip(np.asarray(t_s, dtype=float).reshape(-1), 0.0, self.duration_s)
+        if self.slots == 0:
+            k = np.zeros(t.shape[0], dtype=int)
+        else:
+            k = np.minimum((t / self.slot_s).astype(int), self.slots)  # the end's own state at the duration
+        inside = k < self.slots
+        jerk = self.jerk_m_s3[np.minimum(k, max(self.slots - 1, 0))] * inside[:, None] if self.slots else 0.0
+        tau = np.where(inside, t - self.t_s[k], 0.0)[:, None]
+        here = KinematicState(self.position_m[k], self.velocity_m_s[k], self.acceleration_m_s2[k])
+        return step(here, jerk, tau)
+
 
 def rollout(start: KinematicState, jerk_m_s3: np.ndarray, slot_s: float) -> Trajectory:
-    """Integrate (K, 3) jerks from ``start`` exactly; returns the K-slot trajectory."""
+    """Integrate (K, 3) jerks from ``start`` exactly; returns the K-slot trajectory.
+
+    :func:`step` slot after slot, written as running sums over the slots (the same increments, summed by numpy
+    rather than by a Python loop: a warm replan's rollouts of its 500-slot plans took a quarter of its time)."""
     jerk = np.asarray(jerk_m_s3, dtype=float).reshape(-1, 3)
     k = jerk.shape[0]
-    p = np.empty((k + 1, 3))
-    v = np.empty((k + 1, 3))
+    dt = slot_s
     a = np.empty((k + 1, 3))
-    s = start
-    p[0], v[0], a[0] = s.position_m, s.velocity_m_s, s.acceleration_m_s2
-    for i in range(k):
-        s = step(s, jerk[i], slot_s)
-        p[i + 1], v[i + 1], a[i + 1] = s.position_m, s.velocity_m_s, s.acceleration_m_s2
+    v = np.empty((k + 1, 3))
+    p = np.empty((k + 1, 3))
+    a[0], v[0], p[0] = start.acceleration_m_s2, start.velocity_m_s, start.position_m
+    np.cumsum(jerk * dt, axis=0, out=a[1:])
+    a[1:] += a[0]
+    np.cumsum(a[:-1] * dt + 0.5 * jerk * dt**2, axis=0, out=v[1:])
+    v[1:] += v[0]
+    np.cumsum(v[:-1] * dt + 0.5 * a[:-1] * dt**2 + jerk * dt**3 / 6.0, axis=0, out=p[1:])
+    p[1:] += p[0]
     return Trajectory(np.arange(k + 1) * slot_s, p, v, a, jerk)
 
 

@@ -806,12 +806,10 @@ class CfcScaPlanner:
         # the previous plan as it is; when asked to arrive earlier, its rest compressed onto the horizon
         factor = max(1.0, (previous.trajectory.duration_s - elapsed) / horizon)
         t_prev = elapsed + prob.point_times_s() * factor
-        ref = np.array([previous.trajectory.sample(t).position_m for t in t_prev])
+        ref = previous.trajectory.sample_many(t_prev).position_m
         ref[prob.point_times_s() > horizon + 1e-9] = np.asarray(self.mission.uav.end_m)
-        states = np.zeros((prob.n + 1, 9))
-        for k, t in enumerate(np.arange(prob.n + 1) * prob.h_s):
-            st = previous.trajectory.sample(elapsed + t * factor)
-            states[k] = np.concatenate([st.position_m, st.velocity_m_s * factor, st.acceleration_m_s2 * factor**2])
+        st = previous.trajectory.sample_many(elapsed + np.arange(prob.n + 1) * prob.h_s * factor)
+        states = np.hstack([st.position_m, st.velocity_m_s * factor, st.acceleration_m_s2 * factor**2])
         guess = prob.guess(states, np.zeros((prob.n, 3)))
         return self._sca(req, prob, active, ref, guess, iterations, True, robust)
 
