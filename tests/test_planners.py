@@ -20,12 +20,13 @@ from companion.planning.planners import (
     PLANNERS,
     SHORTEN_EVERY,
     SHORTEN_EVERY_MAX,
+    CfcScaPlanner,
     Planner,
     cold_replan,
     fallback,
     make_planner,
 )
-from companion.planning.sca import SolveStatus, intervals_for
+from companion.planning.sca import ConvexSubproblem, SolveStatus, intervals_for
 from companion.planning.scene import PlanRequest
 
 REFERENCE = MISSIONS / "reference.toml"
@@ -178,6 +179,55 @@ def test_tries_to_arrive_earlier_back_off_after_each_that_fails(reference: Missi
         at += gap
     assert list(tried) == expected, (tried, expected)
     assert not all(tried.values()), tried
+
+
+def test_a_fatrop_iterate_that_passes_the_check_is_flown_without_ipopt(
+    reference: Mission, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Thirty warm replans 1 s apart on the reference mission: where fatrop gives up on a subproblem (its line
+    search) but its last iterate passes the independent check, the iterate is kept and IPOPT is not called for
+    it; at least one such here (9 of 49 fatrop solves gave up on replans like these). Every replan is flown-ready
+    by checks.py's own count: no limit broken, the data owed collected."""
+    events: list[tuple[str, bool]] = []
+    solve, check = ConvexSubproblem.solve, CfcScaPlanner._check
+
+    def spy_solve(self, sp, x0, robust=True, solvers=None):
+        sol = solve(self, sp, x0, robust, solvers)
+        events.append(("+".join(solvers) if solvers else "default", sol.ok))
+        return sol
+
+    def spy_check(self, *args):
+        out = check(self, *args)
+        events.append(("check", bool(out[1])))
+        return out
+
+    monkeypatch.setattr(ConvexSubproblem, "solve", spy_solve)
+    monkeypatch.setattr(CfcScaPlanner, "_check", spy_check)
+    truth = mission_dict(REFERENCE)
+    planner = make_planner("cfc-sca-fast", reference)
+    req = PlanRequest.initial(reference, oracle=True)
+    flown, owed, since = planner.plan(req), req.remaining_bits.copy(), 0.0
+    assert flown.usable, flown.detail
+    events.clear()
+    for t in 3.0 + np.arange(30):
+        owed = owed - _collected(truth, flown.to_json(reference), since, float(t))
+        warm = replace(req, start=flown.trajectory.sample(t - flown.t0_s), t0_s=float(t), remaining_bits=owed)
+        flown = planner.replan(warm, flown)
+        assert flown.status is SolveStatus.FEASIBLE, flown.detail
+        data = flown.to_json(reference)
+        # checks.py's data entries count the mission's data from the plan's start: the owed bits are checked below
+        assert [v for v in violations(truth, data) if "start" not in v and not v.startswith("node")] == [], t
+        got = expected_data_bits(truth, data)
+        assert all(got[n["id"]] >= b * (1 - 1e-6) for n, b in zip(truth["nodes"], owed, strict=True)), (t, got)
+        since = float(t)
+    kept = [
+        i
+        for i, (what, ok) in enumerate(events[:-1])
+        if what == "fatrop" and not ok and events[i + 1] == ("check", True)
+    ]
+    assert kept, events
+    assert all(i + 2 >= len(events) or events[i + 2][0] != "ipopt" for i in kept), events
+    assert all(what != "default" for what, _ in events), "warm replans solve fatrop first, then IPOPT if needed"
 
 
 def test_impossible_mission_fails_and_is_not_usable(reference: Mission) -> None:

@@ -304,7 +304,24 @@ class CfcScaPlanner:
         prev_obj, prev_slack = math.inf, math.inf
         stall = 0
         for it in range(1, max_iterations + 1):
-            sol = prob.solve(self._subproblem(req, prob, active, ref), x0, robust)
+            sp = self._subproblem(req, prob, active, ref)
+            checked = None
+            if stop_when_feasible:
+                # a verified iterate is all this needs: where fatrop gives up on an iterate that passes the check,
+                # it is kept, and IPOPT (up to 8× the solve) takes over only where it does not (reference warm
+                # replans: fatrop gave up on 9 of 49)
+                sol = prob.solve(sp, x0, solvers=tuple(prob.solvers[:1]))
+                if not sol.ok and np.all(np.isfinite(sol.x)):
+                    checked = self._check(req, prob, sol, active)
+                    if checked[1]:
+                        log.debug("%s: kept fatrop's last iterate (%s), verified", self.name, sol.status)
+                        sol = replace(sol, ok=True, status=f"{sol.status}, iterate verified")
+                    else:
+                        checked = None
+                if not sol.ok and robust and len(prob.solvers) > 1:
+                    sol = prob.solve(sp, x0, solvers=tuple(prob.solvers[1:]))
+            else:
+                sol = prob.solve(sp, x0, robust)
             if not sol.ok:
                 if last is None:
                     last = _Attempt(
@@ -320,13 +337,7 @@ class CfcScaPlanner:
                 else:
                     last.reason = f"subproblem {sol.status}"
                 break
-            traj = self._fine(req, prob, sol, active)
-            bits = expected_bits(req, traj)
-            bad = violations(self.mission, traj)
-            # with the uncertainty margin the data must be in even at the worst case (see uncertainty.py)
-            counted = self._counted_bits(req, traj, bits)
-            short = np.flatnonzero(counted < req.remaining_bits * (1 - 1e-9))
-            feasible = not bad and short.size == 0
+            traj, feasible, bits, bad, counted, short = checked or self._check(req, prob, sol, active)
             converged = abs(prev_obj - sol.objective) <= cfg.tolerance * max(1.0, abs(sol.objective))
             if bad:
                 reason = "; ".join(bad)
@@ -349,6 +360,18 @@ class CfcScaPlanner:
         out = best if best is not None else last
         assert out is not None
         return out
+
+    def _check(self, req: PlanRequest, prob: ConvexSubproblem, sol: SubSolution, active: int) -> tuple:
+        """The independent check of a solution on the slot grid with the true model: its trajectory, whether it
+        is feasible, its expected bits (N,), the limits it breaks, the bits it is counted on (N,) and the nodes
+        short of data (indices)."""
+        traj = self._fine(req, prob, sol, active)
+        bits = expected_bits(req, traj)
+        bad = violations(self.mission, traj)
+        # with the uncertainty margin the data must be in even at the worst case (see uncertainty.py)
+        counted = self._counted_bits(req, traj, bits)
+        short = np.flatnonzero(counted < req.remaining_bits * (1 - 1e-9))
+        return traj, not bad and short.size == 0, bits, bad, counted, short
 
     def _counted_bits(self, req: PlanRequest, traj: Trajectory, bits: np.ndarray | None = None) -> np.ndarray:
         """The bits per node (N,) a plan is checked on: with the uncertainty margin, at the worst case (see

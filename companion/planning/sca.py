@@ -481,10 +481,13 @@ class ConvexSubproblem:
         shift[:, times >= (sp.active - 0.5) * self.h_s - 1e-9] = off(np.asarray(sp.end_m))[:, None]
         return shift
 
-    def solve(self, sp: Subproblem, x0: np.ndarray, robust: bool = True) -> SubSolution:
+    def solve(
+        self, sp: Subproblem, x0: np.ndarray, robust: bool = True, solvers: tuple[str, ...] | None = None
+    ) -> SubSolution:
         """One convex solve from the raw guess ``x0`` (see :meth:`guess`).
 
-        fatrop first; with ``robust``, IPOPT takes over where fatrop gives up.
+        fatrop first; with ``robust``, IPOPT takes over where fatrop gives up; ``solvers``: just these, in turn.
+        A solution that is not ``ok`` still holds the last iterate (the caller may check it).
         """
         pv = self._params(sp)
         n, nx, nu = self.n, self.nx, self.nu
@@ -495,7 +498,9 @@ class ConvexSubproblem:
             [np.asarray(pv[k], dtype=float).reshape(self._par_shapes[k]).ravel(order="F") for k in self._par_shapes]
         )
         t0 = time.perf_counter()
-        for solver in self.solvers if robust else self.solvers[:1]:
+        if solvers is None:
+            solvers = tuple(self.solvers if robust else self.solvers[:1])
+        for solver in solvers:
             fn = self._function(solver)
             out = fn(x0=w0, p=pvec, lbg=self._lbg, ubg=self._ubg)
             st = fn.stats()
