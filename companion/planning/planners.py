@@ -306,22 +306,20 @@ class CfcScaPlanner:
         for it in range(1, max_iterations + 1):
             sp = self._subproblem(req, prob, active, ref)
             checked = None
-            if stop_when_feasible:
-                # a verified iterate is all this needs: where fatrop gives up on an iterate that passes the check,
-                # it is kept, and IPOPT (up to 8× the solve) takes over only where it does not (reference warm
-                # replans: fatrop gave up on 9 of 49)
-                sol = prob.solve(sp, x0, solvers=tuple(prob.solvers[:1]))
-                if not sol.ok and np.all(np.isfinite(sol.x)):
-                    checked = self._check(req, prob, sol, active)
-                    if checked[1]:
-                        log.debug("%s: kept fatrop's last iterate (%s), verified", self.name, sol.status)
-                        sol = replace(sol, ok=True, status=f"{sol.status}, iterate verified")
-                    else:
-                        checked = None
-                if not sol.ok and robust and len(prob.solvers) > 1:
-                    sol = prob.solve(sp, x0, solvers=tuple(prob.solvers[1:]))
-            else:
-                sol = prob.solve(sp, x0, robust)
+            # where fatrop gives up on an iterate that passes the check (its line search stalls short of the
+            # subproblem's optimum), the iterate is kept as this iteration's, and IPOPT (up to 8× the solve) takes
+            # over only where it does not verify (reference warm replans: fatrop gave up on 9 of 49); a kept
+            # iterate is not the subproblem's optimum, so the SCA is not called converged on it
+            sol = prob.solve(sp, x0, solvers=tuple(prob.solvers[:1]))
+            if not sol.ok and np.all(np.isfinite(sol.x)):
+                checked = self._check(req, prob, sol, active)
+                if checked[1]:
+                    log.debug("%s: kept fatrop's last iterate (%s), verified", self.name, sol.status)
+                    sol = replace(sol, ok=True, status=f"{sol.status}, iterate verified", verified_iterate=True)
+                else:
+                    checked = None
+            if not sol.ok and robust and len(prob.solvers) > 1:
+                sol = prob.solve(sp, x0, solvers=tuple(prob.solvers[1:]))
             if not sol.ok:
                 if last is None:
                     last = _Attempt(
@@ -338,7 +336,9 @@ class CfcScaPlanner:
                     last.reason = f"subproblem {sol.status}"
                 break
             traj, feasible, bits, bad, counted, short = checked or self._check(req, prob, sol, active)
-            converged = abs(prev_obj - sol.objective) <= cfg.tolerance * max(1.0, abs(sol.objective))
+            converged = not sol.verified_iterate and abs(prev_obj - sol.objective) <= cfg.tolerance * max(
+                1.0, abs(sol.objective)
+            )
             if bad:
                 reason = "; ".join(bad)
             elif short.size:

@@ -126,6 +126,8 @@ class SubSolution:
     jerks: np.ndarray  # (n, 3)
     slack: np.ndarray  # (N,) fraction of each node's remaining data not covered
     objective: float
+    #: the solver gave up on this iterate and the planner's check passed it (see ``CfcScaPlanner._sca``)
+    verified_iterate: bool = False
 
 
 class ConvexSubproblem:
