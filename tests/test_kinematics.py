@@ -52,6 +52,23 @@ def test_rollout_equals_step_after_step_for_varying_jerks() -> None:
         np.testing.assert_allclose(traj.acceleration_m_s2[k], state.acceleration_m_s2, rtol=1e-12, atol=1e-12)
 
 
+def test_sample_many_equals_sample_at_every_time() -> None:
+    """Trajectory.sample_many against sample one time at a time: inside slots, on slot boundaries, at the ends and
+    clamped beyond them, and on a trajectory with no slots."""
+    rng = np.random.default_rng(3)
+    start = KinematicState(rng.normal(0.0, 50.0, 3), rng.normal(0.0, 5.0, 3), rng.normal(0.0, 1.0, 3))
+    traj = rollout(start, rng.normal(0.0, 3.0, (40, 3)), 0.1)
+    times = np.concatenate([[-1.0, 0.0, 4.0, 5.0], rng.uniform(0.0, 4.0, 50), np.arange(41) * 0.1])
+    many = traj.sample_many(times)
+    for i, t in enumerate(times):
+        one = traj.sample(float(t))
+        np.testing.assert_allclose(many.position_m[i], one.position_m, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(many.velocity_m_s[i], one.velocity_m_s, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(many.acceleration_m_s2[i], one.acceleration_m_s2, rtol=1e-12, atol=1e-12)
+    still = rollout(start, np.zeros((0, 3)), 0.1)
+    np.testing.assert_array_equal(still.sample_many(np.array([0.0, 2.0])).position_m, [start.position_m] * 2)
+
+
 def test_transition_matrix_equals_step() -> None:
     a_mat, b_vec = transition(0.3)
     state = KinematicState(np.array([1.0, 2.0, 3.0]), np.array([0.1, 0.2, 0.3]), np.array([-1.0, 0.0, 1.0]))

@@ -191,14 +191,14 @@ def test_a_fatrop_iterate_that_passes_the_check_is_flown_without_ipopt(
     events: list[tuple[str, bool]] = []
     solve, check = ConvexSubproblem.solve, CfcScaPlanner._check
 
-    def spy_solve(self, sp, x0, robust=True, solvers=None):
-        sol = solve(self, sp, x0, robust, solvers)
+    def spy_solve(self, sp, x0, solvers=None):
+        sol = solve(self, sp, x0, solvers)
         events.append(("+".join(solvers) if solvers else "default", sol.ok))
         return sol
 
     def spy_check(self, *args):
         out = check(self, *args)
-        events.append(("check", bool(out[1])))
+        events.append(("check", bool(out.feasible)))
         return out
 
     monkeypatch.setattr(ConvexSubproblem, "solve", spy_solve)

@@ -20,7 +20,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Protocol, runtime_checkable
+from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -119,6 +119,17 @@ class _Attempt:
     solution: SubSolution | None
     reason: str
     shortfall_bits: float = math.inf  # data still missing over all nodes, as the check counts it (bit)
+
+
+class _Check(NamedTuple):
+    """What the independent check of a solution found (see :meth:`CfcScaPlanner._check`)."""
+
+    trajectory: Trajectory  # on the slot grid, by the true model
+    feasible: bool  # no limit broken and every node's data counted in
+    bits: np.ndarray  # (N,) expected bits per node
+    violations: list[str]  # the limits it breaks
+    counted_bits: np.ndarray  # (N,) the bits it is checked on (with the uncertainty margin, the worst case)
+    short: np.ndarray  # indices of the nodes short of data
 
 
 class CfcScaPlanner:
@@ -305,21 +316,20 @@ class CfcScaPlanner:
         stall = 0
         for it in range(1, max_iterations + 1):
             sp = self._subproblem(req, prob, active, ref)
-            checked = None
             # where fatrop gives up on an iterate that passes the check (its line search stalls short of the
             # subproblem's optimum), the iterate is kept as this iteration's, and IPOPT (up to 8× the solve) takes
             # over only where it does not verify (reference warm replans: fatrop gave up on 9 of 49); a kept
             # iterate is not the subproblem's optimum, so the SCA is not called converged on it
-            sol = prob.solve(sp, x0, solvers=tuple(prob.solvers[:1]))
+            sol = prob.solve(sp, x0, prob.solvers[:1])
+            checked: _Check | None = None
             if not sol.ok and np.all(np.isfinite(sol.x)):
-                checked = self._check(req, prob, sol, active)
-                if checked[1]:
+                probe = self._check(req, prob, sol, active)
+                if probe.feasible:
                     log.debug("%s: kept fatrop's last iterate (%s), verified", self.name, sol.status)
                     sol = replace(sol, ok=True, status=f"{sol.status}, iterate verified", verified_iterate=True)
-                else:
-                    checked = None
+                    checked = probe
             if not sol.ok and robust and len(prob.solvers) > 1:
-                sol = prob.solve(sp, x0, solvers=tuple(prob.solvers[1:]))
+                sol = prob.solve(sp, x0, prob.solvers[1:])
             if not sol.ok:
                 if last is None:
                     last = _Attempt(
@@ -336,9 +346,8 @@ class CfcScaPlanner:
                     last.reason = f"subproblem {sol.status}"
                 break
             traj, feasible, bits, bad, counted, short = checked or self._check(req, prob, sol, active)
-            converged = not sol.verified_iterate and abs(prev_obj - sol.objective) <= cfg.tolerance * max(
-                1.0, abs(sol.objective)
-            )
+            change = abs(prev_obj - sol.objective)
+            converged = not sol.verified_iterate and change <= cfg.tolerance * max(1.0, abs(sol.objective))
             if bad:
                 reason = "; ".join(bad)
             elif short.size:
@@ -361,17 +370,15 @@ class CfcScaPlanner:
         assert out is not None
         return out
 
-    def _check(self, req: PlanRequest, prob: ConvexSubproblem, sol: SubSolution, active: int) -> tuple:
-        """The independent check of a solution on the slot grid with the true model: its trajectory, whether it
-        is feasible, its expected bits (N,), the limits it breaks, the bits it is counted on (N,) and the nodes
-        short of data (indices)."""
+    def _check(self, req: PlanRequest, prob: ConvexSubproblem, sol: SubSolution, active: int) -> _Check:
+        """The independent check of a solution on the slot grid with the true model (see :class:`_Check`)."""
         traj = self._fine(req, prob, sol, active)
         bits = expected_bits(req, traj)
         bad = violations(self.mission, traj)
         # with the uncertainty margin the data must be in even at the worst case (see uncertainty.py)
         counted = self._counted_bits(req, traj, bits)
         short = np.flatnonzero(counted < req.remaining_bits * (1 - 1e-9))
-        return traj, not bad and short.size == 0, bits, bad, counted, short
+        return _Check(traj, not bad and short.size == 0, bits, bad, counted, short)
 
     def _counted_bits(self, req: PlanRequest, traj: Trajectory, bits: np.ndarray | None = None) -> np.ndarray:
         """The bits per node (N,) a plan is checked on: with the uncertainty margin, at the worst case (see

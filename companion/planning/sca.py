@@ -38,6 +38,7 @@ import logging
 import math
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
 
@@ -483,13 +484,11 @@ class ConvexSubproblem:
         shift[:, times >= (sp.active - 0.5) * self.h_s - 1e-9] = off(np.asarray(sp.end_m))[:, None]
         return shift
 
-    def solve(
-        self, sp: Subproblem, x0: np.ndarray, robust: bool = True, solvers: tuple[str, ...] | None = None
-    ) -> SubSolution:
+    def solve(self, sp: Subproblem, x0: np.ndarray, solvers: Sequence[str] | None = None) -> SubSolution:
         """One convex solve from the raw guess ``x0`` (see :meth:`guess`).
 
-        fatrop first; with ``robust``, IPOPT takes over where fatrop gives up; ``solvers``: just these, in turn.
-        A solution that is not ``ok`` still holds the last iterate (the caller may check it).
+        ``solvers`` (of :attr:`solvers`) in turn until one succeeds; by default all of them: fatrop, then IPOPT
+        where fatrop gives up. A solution that is not ``ok`` still holds the last iterate (the caller may check it).
         """
         pv = self._params(sp)
         n, nx, nu = self.n, self.nx, self.nu
@@ -500,9 +499,7 @@ class ConvexSubproblem:
             [np.asarray(pv[k], dtype=float).reshape(self._par_shapes[k]).ravel(order="F") for k in self._par_shapes]
         )
         t0 = time.perf_counter()
-        if solvers is None:
-            solvers = tuple(self.solvers if robust else self.solvers[:1])
-        for solver in solvers:
+        for solver in self.solvers if solvers is None else solvers:
             fn = self._function(solver)
             out = fn(x0=w0, p=pvec, lbg=self._lbg, ubg=self._ubg)
             st = fn.stats()
