@@ -33,7 +33,7 @@ TARGETS: dict[str, tuple[float, float, bool]] = {
 }
 
 
-def _forget_process_caches() -> None:
+def forget_process_caches() -> None:
     """Drop what this process built or computed, as a new process would start (the disk cache stays)."""
     from companion.planning import kinematic, sca
 
@@ -41,7 +41,7 @@ def _forget_process_caches() -> None:
     kinematic.forget()
 
 
-def _companion_start(mission: Mission, planner_name: str) -> dict[str, float]:
+def companion_start(mission: Mission, planner_name: str) -> dict[str, float]:
     """The companion's start, timed as its planner thread runs it (:mod:`companion.flight.executor`): the build
     of the search's upper end (:func:`plancache.prepare`), the first plan, the build of the replan ladder."""
     planner = make_planner(planner_name, mission)
@@ -94,11 +94,11 @@ def figures(mission: Mission, progress: Callable[[str], None] | None = None) -> 
         os.environ[plancache.CACHE_ENV] = cache
         try:
             say("build and first plan, first start")
-            _forget_process_caches()
-            first = _companion_start(mission, "cfc-sca-fast")
+            forget_process_caches()
+            first = companion_start(mission, "cfc-sca-fast")
             say("build and first plan, second start")
-            _forget_process_caches()
-            second = _companion_start(mission, "cfc-sca-fast")
+            forget_process_caches()
+            second = companion_start(mission, "cfc-sca-fast")
         finally:
             if saved is None:
                 os.environ.pop(plancache.CACHE_ENV, None)
