@@ -4,12 +4,17 @@ evaluator's flight loop (its aggregate recomputed from its rows), and resuming a
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import MISSIONS
+from conftest import MISSIONS, ROOT
 
 from companion.model.mission import Mission, MotionKind, Prediction
 from sim.campaigns import campaign, montecarlo
@@ -277,3 +282,46 @@ def test_the_tracker_comparison_is_computed_from_paired_rows() -> None:
     assert "Over the 2 pairs that both completed, `k = 2` flew 10.0% longer on average than `k = 0`" in text
     assert "| m | imm | 2 | 20 | 0.5 | 3/3, 50.0 s | 2/2, 60.5 s |" in text
     assert "| m | constant_velocity |" not in text  # flown at one margin only
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_a_campaign_at_once_keeping_the_flights_it_finished(tmp_path: Path) -> None:
+    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) ends a two-worker campaign within
+    seconds, not after every flight asked for: the exit code is 130, nothing of it is left running, and the
+    rows on disk are whole, so the same command resumes from them."""
+    out = tmp_path / "campaign"
+    cmd = [sys.executable, "-m", "companion.cli", "campaign", "random", "--missions", "4", "--seed", "2"]
+    cmd += ["--out", str(out), "--workers", "2", "--latency", "deterministic"]
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+    runs = out / "runs"
+    deadline = time.monotonic() + 600.0
+    try:
+        while not (runs.is_dir() and any(runs.glob("*.json"))):
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, "no flight finished in 600 s"
+            time.sleep(0.5)
+        os.killpg(proc.pid, signal.SIGINT)
+        t0 = time.monotonic()
+        _, err = proc.communicate(timeout=60.0)
+        stopped_s = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    assert proc.returncode == 130, err
+    assert "interrupted" in err
+    assert stopped_s < 60.0
+    gone = time.monotonic() + 10.0
+    while True:  # the workers too (a worker still flying would hold the group)
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            break
+        assert time.monotonic() < gone, "a worker outlived the interrupted campaign"
+        time.sleep(0.2)
+    kept = sorted(runs.glob("*.json"))
+    assert 1 <= len(kept) < 4  # what finished, and not what was still in the air or queued
+    for row in kept:
+        assert json.loads(row.read_text())["mission_file"].startswith("missions/")

@@ -13,8 +13,10 @@ they need no mission files), and ``local`` starts a ``LocalCluster`` of
 
 from __future__ import annotations
 
+import logging
 import multiprocessing
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable, Iterable
@@ -26,6 +28,8 @@ from typing import Any
 from companion.flight.executor import Latency
 from companion.model.mission import Mission
 from sim.evaluation.evaluate import Run, fly
+
+log = logging.getLogger(__name__)
 
 
 class PoolError(ConnectionError):
@@ -97,16 +101,32 @@ def run_flights(
             progress(len(flights), len(flights), "done", time.perf_counter() - t0)
         return out
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(workers, len(flights)), mp_context=ctx) as pool:
-        futures = {pool.submit(fly_one, f): k for k, f in enumerate(flights)}
-        try:
-            return _gather(futures, flights, progress, as_completed(futures), on_result)
-        except BrokenProcessPool as exc:
-            running = [flights[k].label for fut, k in futures.items() if not fut.done() or fut.exception()]
-            raise PoolError(
-                "a worker process died (killed: out of memory?) while flying one of: "
-                + ", ".join(running[: min(workers, len(running)) + 1])
-            ) from exc
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(flights)), mp_context=ctx, initializer=_ignore_sigint)
+    futures = {pool.submit(fly_one, f): k for k, f in enumerate(flights)}
+    try:
+        return _gather(futures, flights, progress, as_completed(futures), on_result)
+    except BrokenProcessPool as exc:
+        running = [flights[k].label for fut, k in futures.items() if not fut.done() or fut.exception()]
+        raise PoolError(
+            "a worker process died (killed: out of memory?) while flying one of: "
+            + ", ".join(running[: min(workers, len(running)) + 1])
+        ) from exc
+    except KeyboardInterrupt:
+        # interrupted (Ctrl-C): the flights in the air are abandoned (a campaign flies them again when it
+        # resumes: their rows were never written) and the queued ones cancelled, instead of the pool's exit
+        # waiting for every flight asked for
+        log.warning("interrupted: abandoning %d flights not finished", sum(not f.done() for f in futures))
+        for worker in list((getattr(pool, "_processes", None) or {}).values()):
+            worker.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _ignore_sigint() -> None:
+    """A worker leaves Ctrl-C (sent to the whole foreground process group) to the process that started it."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _gather(
