@@ -1,25 +1,31 @@
 #!/usr/bin/env python3
-"""Where the speed table's time goes: every figure of ``corridor bench`` profiled with native stacks (py-spy).
+"""Where the speed table's time goes: every figure of ``corridor bench`` profiled, natively and in Python.
 
-    python benchmarks/native_profile.py --out docs/profile.md          # missions/reference.toml
-    python benchmarks/native_profile.py --from-raw runs/profile.txt    # the report of a recording made before
+    python benchmarks/native_profile.py --out docs/profile.md      # missions/reference.toml
 
-A child process runs the bench's workloads one after the other, each in a function of its own
-(:data:`PHASES`), under ``py-spy record --native``; the samples are then attributed to a figure by those
-functions (and, inside ``companion.bench.run``, by the call under it: the build, the cold plan or the warm
-replans) and to a category by what the stack is doing (:func:`category`): a solver's function evaluations in
-CasADi's SX virtual machine, the solver's own linear algebra, CasADi building, numpy, or Python. Shares, not
-times: py-spy stops the process for every native sample, so the absolute times are the bench's
-(``python benchmarks/speed.py``), not these.
+A child process runs the bench's workloads one after the other (:func:`child`) and writes when each
+figure's part began and ended (the bench's ``mark`` callbacks, on ``CLOCK_MONOTONIC``). It runs twice:
 
-Not part of the test run (it takes a few minutes and needs ``pip install py-spy``).
+- under ``perf record -e cpu-clock -k CLOCK_MONOTONIC``: each sample is the function the CPU was in, put in a
+  figure by its time and in a category by its library (:func:`category`): CasADi's SX virtual machine
+  evaluating the problem's functions, fatrop and blasfeo, IPOPT and MUMPS, CasADi's building, numpy, the
+  Python interpreter, the C library and the kernel;
+- under ``py-spy record --nonblocking`` (Python frames only): each sample is put in the part of the program
+  (:data:`PARTS`) of its innermost project frame.
+
+(py-spy's own native mode stops the process for each sample and put a third of the warm replans in
+``clock_gettime``, which perf, sampling from the kernel, does not see: hence perf for the native side.)
+
+Not part of the test run: it takes about ten minutes and needs Linux ``perf`` and ``pip install py-spy``.
 """
 
 from __future__ import annotations
 
 import argparse
+import bisect
 import collections
-import os
+import json
+import re
 import shutil
 import subprocess
 import sys
@@ -32,71 +38,56 @@ from sim.evaluation import evaluate, speed
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: The child's workload functions, in the order they run: each figure's samples are those under its function.
-PHASES = (
-    "p_first_start",
-    "p_second_start",
-    "p_fast",
-    "p_dwa",
-    "p_paper_build",
-    "p_paper",
-    "p_evaluator_warmup",
-    "p_evaluator",
-)
-#: (figure, phase, the calls under ``companion.bench.run`` or ``speed.companion_start`` that the figure times
-#: (a function or method name), or None for all of the phase)
-FIGURES = (
-    ("build (second start)", "p_second_start", ("prepare", "prepare_replans")),
-    ("cold plan (second start)", "p_second_start", ("plan",)),
-    ("warm replans", "p_fast", ("replan",)),
-    ("DWA replans", "p_dwa", ("replan",)),
-    ("paper's grid cold plan", "p_paper", ("plan",)),
-    ("evaluator flight", "p_evaluator", None),
-)
+#: Figure → the workload and the bench part (its ``mark``) that the speed table times.
+FIGURES = {
+    "build (second start)": ("second start", "build"),
+    "cold plan (second start)": ("second start", "cold"),
+    "warm replans": ("cfc-sca-fast", "warm"),
+    "DWA replans": ("dwa", "warm"),
+    "paper's grid cold plan": ("cfc-sca after its build", "cold"),
+    "evaluator flight": ("evaluator", "flight"),
+}
 CATEGORIES = (
-    "fatrop: function evaluations (SX virtual machine)",
-    "fatrop: its own iteration and linear algebra (blasfeo)",
-    "IPOPT: function evaluations (SX virtual machine)",
-    "IPOPT: its own iteration and linear algebra (MUMPS)",
-    "CasADi: building (symbolic derivatives, solver creation)",
-    "CasADi: other calls",
-    "numpy",
-    "Python",
+    "CasADi: the problem's functions (SX virtual machine)",
+    "fatrop and blasfeo (with its CasADi interface)",
+    "IPOPT, MUMPS and BLAS (with its CasADi interface)",
+    "CasADi: building and bookkeeping",
+    "numpy and libm",
+    "Python interpreter",
+    "C library and kernel (allocation, copies, pages)",
+    "other",
 )
-#: For the evaluator: which part of the program a sample is in (the first that matches, searched from the leaf).
+#: Which part of the program a Python sample is in: the first that matches, searched from the innermost frame.
 PARTS = (
     ("planner", ("companion/planning/",)),
     ("simulated vehicle and autopilot", ("sim/px4/",)),
     ("world (nodes, jammers, radio, reports)", ("sim/world/",)),
-    ("flight loop and companion", ("companion/flight/", "companion/model/")),
-    ("evaluator", ("sim/evaluation/",)),
+    ("flight loop and companion model", ("companion/flight/", "companion/model/")),
+    ("evaluator and bench", ("sim/evaluation/", "companion/bench.py")),
 )
+_PERF_LINE = re.compile(r"^\s*(?P<t>\d+\.\d+):\s+[0-9a-f]+\s+(?P<sym>.*?)\s+\((?P<dso>[^()]*)\)\s*$")
 
 
-def category(frames: list[str]) -> str:
-    """What a sample's stack (root first, as py-spy writes it) is doing: one of :data:`CATEGORIES`.
-
-    Inside a solve (``FatropInterface::solve``, ``IpoptInterface::solve``) a sample is a function evaluation
-    where CasADi evaluates the problem's functions (``calc_function``, ``IpoptUserClass::eval_*``,
-    ``SXFunction::eval``), else the solver's own work; outside a solve, CasADi's work is building where it
-    creates expressions, functions or solvers."""
-    text = ";".join(frames)
-    evaluating = any(k in text for k in ("SXFunction::eval", "calc_function", "IpoptUserClass::eval"))
-    if "FatropInterface::solve" in text:
-        return CATEGORIES[0] if evaluating else CATEGORIES[1]
-    if "IpoptInterface::solve" in text:
-        return CATEGORIES[2] if evaluating else CATEGORIES[3]
-    if "casadi::" in text:
-        evaluated = "SXFunction::eval" in text and "::init" not in text
-        return CATEGORIES[5] if evaluated else CATEGORIES[4]
-    leaf = frames[-1] if frames else ""
-    if any(k in leaf for k in ("numpy", "_multiarray", "openblas")):
+def category(symbol: str, dso: str) -> str:
+    """The category (:data:`CATEGORIES`) of a perf sample: the function the CPU was in and its library."""
+    lib = Path(dso).name
+    if "fatrop" in lib or "blasfeo" in lib:
+        return CATEGORIES[1]
+    if any(k in lib for k in ("ipopt", "mumps", "openblas", "gfortran", "lapack")):
+        return CATEGORIES[2]
+    if lib.startswith("libcasadi") or lib.startswith("_casadi"):
+        return CATEGORIES[0] if "SXFunction::eval" in symbol else CATEGORIES[3]
+    if "numpy" in dso or lib.startswith("libm.") or lib.startswith("libm-"):
+        return CATEGORIES[4]
+    if lib.startswith("libpython") or lib.startswith("python"):
+        return CATEGORIES[5]
+    if lib.startswith(("libc.", "libc-", "libstdc++", "ld-linux")) or "kernel" in lib:
         return CATEGORIES[6]
     return CATEGORIES[7]
 
 
 def part(frames: list[str]) -> str:
-    """For the evaluator: the part of the program a sample is in (:data:`PARTS`), from the leaf upward."""
+    """The part of the program (:data:`PARTS`) of a py-spy stack (root first): its innermost project frame."""
     for frame in reversed(frames):
         for name, keys in PARTS:
             if any(k in frame for k in keys):
@@ -104,13 +95,65 @@ def part(frames: list[str]) -> str:
     return "other"
 
 
-def figure_of(frames: list[str]) -> str | None:
-    """The figure a sample belongs to (:data:`FIGURES`), or None."""
-    phase = next((p for p in PHASES for f in frames if f.startswith(f"{p} (")), None)
-    if phase is None:
-        return None
-    for name, of, calls in FIGURES:
-        if of != phase:
+class Timeline:
+    """The child's marks: (monotonic time s, workload, part), sorted; a time's figure is its last mark's."""
+
+    def __init__(self, marks: list[tuple[float, str, str]]) -> None:
+        self.marks = sorted(marks)
+        self.times = [m[0] for m in self.marks]
+        self.names = {v: k for k, v in FIGURES.items()}
+
+    def figure(self, t_s: float) -> str | None:
+        i = bisect.bisect_right(self.times, t_s) - 1
+        return None if i < 0 else self.names.get(self.marks[i][1:])
+
+
+def parse_perf(text: str, timeline: Timeline) -> dict[str, collections.Counter]:
+    """``perf script -F time,ip,sym,dso`` → figure → category counter (and ``leaf:`` + function counts)."""
+    out: dict[str, collections.Counter] = {}
+    for line in text.splitlines():
+        m = _PERF_LINE.match(line)
+        if not m:
+            continue
+        name = timeline.figure(float(m["t"]))
+        if name is None:
+            continue
+        c = out.setdefault(name, collections.Counter())
+        c[category(m["sym"], m["dso"])] += 1
+        c["leaf:" + f"{m['sym'][:80]} ({Path(m['dso']).name})"] += 1
+    return out
+
+
+def parse_pyspy(raw: str) -> dict[str, collections.Counter]:
+    """py-spy's raw output (``frame;frame;… count`` per line, root first) → figure → part counter. py-spy's
+    samples carry no time: they are put in a figure by the workload's function and the bench's call under its
+    entry (:func:`_pyspy_figure`)."""
+    out: dict[str, collections.Counter] = {}
+    for line in raw.splitlines():
+        stack, _, count = line.rpartition(" ")
+        if not stack or not count.isdigit():
+            continue
+        frames = stack.split(";")
+        name = _pyspy_figure(frames)
+        if name is not None:
+            out.setdefault(name, collections.Counter())[part(frames)] += int(count)
+    return out
+
+
+#: py-spy sees the call stack, not the clock: the workload's function and the call under the bench's entry.
+_PYSPY_CALLS = {
+    "warm replans": ("w_fast", ("replan",)),
+    "DWA replans": ("w_dwa", ("replan",)),
+    "cold plan (second start)": ("w_second_start", ("plan",)),
+    "build (second start)": ("w_second_start", ("prepare", "prepare_replans")),
+    "paper's grid cold plan": ("w_paper", ("plan",)),
+    "evaluator flight": ("w_evaluator", None),
+}
+
+
+def _pyspy_figure(frames: list[str]) -> str | None:
+    for name, (workload, calls) in _PYSPY_CALLS.items():
+        if not any(f.startswith(f"{workload} (") for f in frames):
             continue
         if calls is None:
             return name
@@ -122,157 +165,167 @@ def figure_of(frames: list[str]) -> str | None:
     return None
 
 
-def parse(raw: str) -> dict[str, dict[str, collections.Counter]]:
-    """py-spy's raw output (``frame;frame;… count`` per line) → figure → {"category", "part", "leaf"} counters."""
-    out: dict[str, dict[str, collections.Counter]] = {}
-    for line in raw.splitlines():
-        stack, _, count = line.rpartition(" ")
-        if not stack or not count.isdigit():
-            continue
-        frames = stack.split(";")
-        name = figure_of(frames)
-        if name is None:
-            continue
-        n = int(count)
-        slot = out.setdefault(name, {k: collections.Counter() for k in ("category", "part", "leaf")})
-        slot["category"][category(frames)] += n
-        slot["part"][part(frames)] += n
-        slot["leaf"][frames[-1][:100]] += n
-    return out
-
-
-def report(profile: dict[str, dict[str, collections.Counter]], command: str, rate_hz: int) -> str:
+def report(native: dict[str, collections.Counter], parts: dict[str, collections.Counter], command: str) -> str:
     """The Markdown report: every share computed from the samples."""
+    names = list(FIGURES)
+    totals = {n: sum(v for k, v in native.get(n, {}).items() if not k.startswith("leaf:")) for n in names}
     lines = [
         "# Where the time goes: the speed table profiled",
         "",
-        f"Generated by `{command}` (py-spy {rate_hz} Hz, native stacks, on this project's 2-core machine). Each",
-        "figure of the speed table (README, Performance) is profiled on the same calls `corridor bench` times;",
-        "the shares are of that figure's samples. py-spy stops the process for each native sample, so the times",
-        "are the bench's, not these.",
+        f"Generated by `{command}` on this project's 2-core machine. Each figure of the speed table (README,",
+        "Performance) is profiled on the calls `corridor bench` times. The native shares are of perf's samples",
+        "(`cpu-clock`, the function the CPU was in); the parts are of py-spy's (Python frames). Shares, not",
+        "times: the times are the bench's.",
         "",
-        "| category | " + " | ".join(name for name, _, _ in FIGURES) + " |",
-        "|---|" + "---|" * len(FIGURES),
+        "## Native: where the CPU was",
+        "",
+        "| category | " + " | ".join(names) + " |",
+        "|---|" + "---|" * len(names),
     ]
-    counts = [profile.get(name, {}).get("category", collections.Counter()) for name, _, _ in FIGURES]
-    totals = [sum(c.values()) for c in counts]
     for k in CATEGORIES:
-        cells = [f"{100 * c[k] / t:.0f} %" if t else "–" for c, t in zip(counts, totals, strict=True)]
+        cells = [f"{100 * native.get(n, {}).get(k, 0) / totals[n]:.0f} %" if totals[n] else "–" for n in names]
         lines.append(f"| {k} | " + " | ".join(cells) + " |")
-    lines.append("| samples | " + " | ".join(str(t) for t in totals) + " |")
-    lines += ["", "## In one sentence each", ""]
-    for name, _, _ in FIGURES:
-        c = profile.get(name, {}).get("category", collections.Counter())
-        total = sum(c.values())
+    lines.append("| samples | " + " | ".join(str(totals[n]) for n in names) + " |")
+    lines += ["", "## Python: which part of the program", ""]
+    ptotals = {n: sum(parts.get(n, {}).values()) for n in names}
+    keys = [p for p, _ in PARTS] + ["other"]
+    lines += ["| part | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for k in keys:
+        cells = [f"{100 * parts.get(n, {}).get(k, 0) / ptotals[n]:.0f} %" if ptotals[n] else "–" for n in names]
+        lines.append(f"| {k} | " + " | ".join(cells) + " |")
+    lines.append("| samples | " + " | ".join(str(ptotals[n]) for n in names) + " |")
+    lines += ["", "## Per figure", ""]
+    for n in names:
+        c, total = native.get(n, collections.Counter()), totals[n]
         if not total:
-            lines.append(f"- {name}: no samples.")
+            lines.append(f"- **{n}**: no samples.")
             continue
-        evals = c[CATEGORIES[0]] + c[CATEGORIES[2]]
-        solver = evals + c[CATEGORIES[1]] + c[CATEGORIES[3]]
-        first, most = c.most_common(1)[0]
-        text = f"- {name}: the largest share is {first} ({100 * most / total:.0f} %); the solvers are "
-        text += f"{100 * solver / total:.0f} %"
+        cats = collections.Counter({k: c[k] for k in CATEGORIES})
+        first, most = cats.most_common(1)[0]
+        solver = c[CATEGORIES[0]] + c[CATEGORIES[1]] + c[CATEGORIES[2]]
+        text = f"- **{n}**: the largest share is {first} ({100 * most / total:.0f} %)"
         if solver:
-            text += f", and function evaluations in the SX virtual machine are {100 * evals / solver:.0f} % of that"
-        lines.append(text + ".")
-    flight = profile.get(FIGURES[-1][0])
-    if flight:
-        parts = flight["part"]
-        total = sum(parts.values())
-        lines += ["", "## The evaluator's flight, by part of the program", "", "| part | share |", "|---|---|"]
-        for name, n in parts.most_common():
-            lines.append(f"| {name} | {100 * n / total:.0f} % |")
-    lines += ["", "## The hottest functions (the leaf of each sample) per figure", ""]
-    for name, _, _ in FIGURES:
-        leaves = profile.get(name, {}).get("leaf") or collections.Counter()
-        total = sum(leaves.values())
-        if not total:
-            continue
-        lines += [f"**{name}** ({total} samples)", "", "| function | share |", "|---|---|"]
-        for leaf, n in leaves.most_common(8):
-            lines.append(f"| `{leaf}` | {100 * n / total:.1f} % |")
-        lines.append("")
+            text += (
+                f"; the problem's functions and the solvers together are {100 * solver / total:.0f} %, and the "
+                f"functions (SX virtual machine) are {100 * c[CATEGORIES[0]] / solver:.0f} % of that"
+            )
+        leaves = collections.Counter({k[5:]: v for k, v in c.items() if k.startswith("leaf:")}).most_common(3)
+        text += ". Hottest functions: " + ", ".join(f"`{k}` {100 * v / total:.0f} %" for k, v in leaves) + "."
+        lines.append(text)
     return "\n".join(lines).rstrip() + "\n"
 
 
-def p_first_start(mission) -> None:
+def w_first_start(mission, mark) -> None:
     speed.forget_process_caches()
     speed.companion_start(mission, "cfc-sca-fast")
 
 
-def p_second_start(mission) -> None:
+def w_second_start(mission, mark) -> None:
     speed.forget_process_caches()
-    speed.companion_start(mission, "cfc-sca-fast")
+    speed.companion_start(mission, "cfc-sca-fast", mark=mark("second start"))
 
 
-def p_fast(mission) -> None:
-    bench.run(mission, "cfc-sca-fast")
+def w_fast(mission, mark) -> None:
+    bench.run(mission, "cfc-sca-fast", mark=mark("cfc-sca-fast"))
 
 
-def p_dwa(mission) -> None:
-    bench.run(mission, "dwa")
+def w_dwa(mission, mark) -> None:
+    bench.run(mission, "dwa", mark=mark("dwa"))
 
 
-def p_paper_build(mission) -> None:
+def w_paper_build(mission, mark) -> None:
     bench.run(mission, "cfc-sca", max_replans=0)
 
 
-def p_paper(mission) -> None:
-    bench.run(mission, "cfc-sca", max_replans=0)
+def w_paper(mission, mark) -> None:
+    bench.run(mission, "cfc-sca", max_replans=0, mark=mark("cfc-sca after its build"))
 
 
-def p_evaluator_warmup(mission) -> None:
+def w_evaluator_warmup(mission, mark) -> None:
     evaluate.fly(mission, "cfc-sca-fast", mission.seed)
 
 
-def p_evaluator(mission) -> None:
+def w_evaluator(mission, mark) -> None:
+    mark("evaluator")("flight")
     evaluate.fly(mission, "cfc-sca-fast", mission.seed)
+    mark("evaluator")("end")
 
 
-def child(mission_path: str) -> None:
-    """The workloads, one function each (their names are how the samples are attributed), in :data:`PHASES`'
-    order: both starts in a fresh disk cache (the first finds nothing on disk, the second its cache)."""
+WORKLOADS = (
+    w_first_start,
+    w_second_start,
+    w_fast,
+    w_dwa,
+    w_paper_build,
+    w_paper,
+    w_evaluator_warmup,
+    w_evaluator,
+)
+
+
+def child(mission_path: str, marks_path: str) -> None:
+    """The workloads in order (both starts in a fresh disk cache: the first finds nothing, the second its
+    cache), writing ``[t_s, workload, part]`` marks to ``marks_path``."""
+    import os
+
     from companion.flight import plancache
     from companion.model.mission import Mission
 
     mission = Mission.from_file(mission_path)
+    marks: list[tuple[float, str, str]] = []
+
+    def mark(workload: str):
+        return lambda what: marks.append((time.monotonic(), workload, what))
+
     with tempfile.TemporaryDirectory(prefix="corridor-profile-cache-") as cache:
         os.environ[plancache.CACHE_ENV] = cache
-        for name in PHASES:
+        for w in WORKLOADS:
             t0 = time.perf_counter()
-            globals()[name](mission)
-            sys.stderr.write(f"{name}: {time.perf_counter() - t0:.1f} s\n")
+            w(mission, mark)
+            marks.append((time.monotonic(), "", "between"))
+            sys.stderr.write(f"{w.__name__}: {time.perf_counter() - t0:.1f} s\n")
+    Path(marks_path).write_text(json.dumps(marks))
+
+
+def _tool(name: str) -> str | None:
+    beside = Path(sys.executable).with_name(name)  # a venv's, when its bin is not on PATH
+    return str(beside) if beside.exists() else shutil.which(name)
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("mission", nargs="?", default="missions/reference.toml")
-    parser.add_argument("--rate", type=int, default=100, help="py-spy's samples per second")
-    parser.add_argument("--raw", default=None, help="keep py-spy's raw recording here")
-    parser.add_argument("--from-raw", default=None, help="report a raw recording made before (no run)")
+    parser.add_argument("--rate", type=int, default=200, help="samples per second (both recorders)")
     parser.add_argument("--out", default=None, help="write the Markdown report here (else print it)")
-    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
-        child(args.mission)
+        child(args.mission, args.child)
         return 0
+    perf, spy = _tool("perf"), _tool("py-spy")
+    if perf is None or spy is None:
+        sys.stderr.write("native_profile.py: needs Linux perf and py-spy (pip install py-spy)\n")
+        return 2
+    me = [sys.executable, str(Path(__file__).resolve()), args.mission, "--child"]
+    with tempfile.TemporaryDirectory() as tmp:
+        t = Path(tmp)
+        cmd = [perf, "record", "-q", "-e", "cpu-clock", "-F", str(args.rate), "-k", "CLOCK_MONOTONIC"]
+        if subprocess.run([*cmd, "-o", str(t / "perf.data"), "--", *me, str(t / "marks1.json")], cwd=ROOT).returncode:
+            return 1
+        script = subprocess.run(
+            [perf, "script", "-i", str(t / "perf.data"), "-F", "time,ip,sym,dso"],
+            capture_output=True,
+            text=True,
+            cwd=ROOT,
+        )
+        timeline = Timeline([tuple(m) for m in json.loads((t / "marks1.json").read_text())])
+        native = parse_perf(script.stdout, timeline)
+        cmd = [spy, "record", "--nonblocking", "--format", "raw", "-r", str(args.rate), "-o", str(t / "spy.txt")]
+        if subprocess.run([*cmd, "--", *me, str(t / "marks2.json")], cwd=ROOT).returncode:
+            return 1
+        parts = parse_pyspy((t / "spy.txt").read_text())
     command = "python benchmarks/native_profile.py" + (f" --out {args.out}" if args.out else "")
-    if args.from_raw:
-        raw = Path(args.from_raw).read_text()
-    else:
-        spy = shutil.which("py-spy")
-        if spy is None:
-            sys.stderr.write("profile.py: py-spy not found (pip install py-spy)\n")
-            return 2
-        with tempfile.TemporaryDirectory() as tmp:
-            target = Path(args.raw) if args.raw else Path(tmp) / "raw.txt"
-            cmd = [spy, "record", "--native", "--format", "raw", "-r", str(args.rate), "-o", str(target), "--"]
-            cmd += [sys.executable, str(Path(__file__).resolve()), args.mission, "--child"]
-            done = subprocess.run(cmd, cwd=ROOT)
-            if done.returncode != 0:
-                return done.returncode
-            raw = target.read_text()
-    text = report(parse(raw), command, args.rate)
+    text = report(native, parts, command)
     if args.out:
         Path(args.out).write_text(text)
     else:

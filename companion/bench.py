@@ -10,6 +10,7 @@ previous plan.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
 
@@ -42,16 +43,27 @@ def _percentiles_ms(values_s: list[float]) -> dict[str, float]:
     return {"p50": float(np.percentile(ms, 50)), "p95": float(np.percentile(ms, 95)), "max": float(ms.max())}
 
 
-def run(mission: Mission, planner_name: str = "cfc-sca-fast", max_replans: int = 200) -> dict[str, Any]:
-    """Benchmark a planner on a mission; returns the JSON-ready result."""
+def run(
+    mission: Mission,
+    planner_name: str = "cfc-sca-fast",
+    max_replans: int = 200,
+    mark: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Benchmark a planner on a mission; returns the JSON-ready result. ``mark`` (a profiler's) is told where
+    each part begins: "build", "cold", "build", "warm", then "end"."""
+    say = mark or (lambda _part: None)
     planner = make_planner(planner_name, mission)
     req = PlanRequest.initial(mission, oracle=True)
     t0 = time.perf_counter()
+    say("build")
     build_s = plancache.prepare(planner, req)
+    say("cold")
     plan = planner.plan(req)
     cold_total_s = time.perf_counter() - t0
+    say("build")
     if hasattr(planner, "prepare_replans") and plan.usable:
         build_s += planner.prepare_replans(plan)
+    say("warm")
     cold = plan
     period = mission.planner.replan_period_s
     warm_s: list[float] = []
@@ -85,6 +97,7 @@ def run(mission: Mission, planner_name: str = "cfc-sca-fast", max_replans: int =
         warm_iters.append(new.iterations)
         statuses[new.status.value] = statuses.get(new.status.value, 0) + 1
         current = new if new.usable else current
+    say("end")
     return {
         "mission": mission.name,
         "planner": planner_name,

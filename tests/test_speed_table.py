@@ -53,34 +53,48 @@ def _profile_script():
 
 
 def test_the_profile_attributes_samples_to_their_figure_and_category() -> None:
-    """Synthetic py-spy stacks (root first): each lands in the figure of its workload function and the call
-    under the bench, in the category of what it does; the report's shares are computed from those counts."""
+    """Synthetic perf and py-spy samples: each lands in its figure (by its time between the child's marks, or by
+    its workload's frame), in the category of its library or the part of its innermost project frame, and the
+    report's shares are computed from those counts."""
     script = _profile_script()
-    top = "<module> (benchmarks/native_profile.py:1);main (benchmarks/native_profile.py:2)"
-    warm = f"{top};p_fast (benchmarks/native_profile.py:9);run (companion/bench.py:77)"
-    solve = "CfcScaPlanner.replan (companion/planning/planners.py:1);casadi::FatropInterface::solve (x.so)"
-    start = f"{top};p_second_start (benchmarks/native_profile.py:5);companion_start (sim/evaluation/speed.py:3)"
-    raw = "\n".join(
+    timeline = script.Timeline(
         [
-            f"{warm};{solve};casadi::calc_function<double> (x.so);casadi::SXFunction::eval (libcasadi.so) 7",
-            f"{warm};{solve};kernel_dgemm_nt_4x4_lib4 (libblasfeo.so) 3",
-            f"{warm};CfcScaPlanner.plan (companion/planning/planners.py:2);_check (planners.py:3) 5",  # a cold plan
-            f"{start};prepare (companion/flight/plancache.py:1);casadi::FatropInterface::init (x.so) 4",
-            f"{start};CfcScaPlanner.plan (companion/planning/planners.py:2);rollout (kinematics.py:1) 2",
-            f"{top};p_first_start (benchmarks/native_profile.py:4);prepare (companion/flight/plancache.py:1) 9",
-            f"{top};p_evaluator (benchmarks/native_profile.py:8);fly (sim/evaluation/evaluate.py:1);"
-            "step (sim/px4/vehicle.py:3) 6",
-            "not a sample line",
+            (10.0, "cfc-sca-fast", "build"),
+            (11.0, "cfc-sca-fast", "warm"),
+            (12.0, "", "between"),
+            (20.0, "second start", "build"),
+            (21.0, "second start", "cold"),
+            (22.0, "", "between"),
         ]
     )
-    profile = script.parse(raw)
+    fatrop = "/v/casadi/libfatrop.so.1.1.8"
+    perf = "\n".join(
+        [f"  11.{k}00: 7f00 casadi::SXFunction::eval (/v/casadi/libcasadi.so.3.7)" for k in range(7)]
+        + [f"  11.{k}50: 7f01 fatrop::AugSystemSolver::solve ({fatrop})" for k in range(3)]
+        + ["  10.500: 7f02 casadi::SXElem::SXElem (/v/casadi/libcasadi.so.3.7)"]  # the build before warm
+        + ["  20.500: 7f03 casadi::SXFunction::init (/v/casadi/libcasadi.so.3.7)"]
+        + ["  21.500: 7f04 _PyEval_EvalFrameDefault (/usr/lib/libpython3.11.so.1.0)"]
+        + ["  30.000: 7f05 malloc (/usr/lib/libc.so.6)", "not a sample"]  # after every mark: no figure
+    )
+    native = script.parse_perf(perf, timeline)
     cats = script.CATEGORIES
-    assert dict(profile["warm replans"]["category"]) == {cats[0]: 7, cats[1]: 3}
-    assert dict(profile["build (second start)"]["category"]) == {cats[4]: 4}
-    assert dict(profile["cold plan (second start)"]["category"]) == {cats[7]: 2}
-    assert dict(profile["evaluator flight"]["part"]) == {"simulated vehicle and autopilot": 6}
-    assert set(profile) == {"warm replans", "build (second start)", "cold plan (second start)", "evaluator flight"}
-    text = script.report(profile, "python benchmarks/native_profile.py", 100)
+    assert {k: v for k, v in native["warm replans"].items() if not k.startswith("leaf:")} == {cats[0]: 7, cats[1]: 3}
+    assert native["build (second start)"][cats[3]] == 1
+    assert native["cold plan (second start)"][cats[5]] == 1
+    assert set(native) == {"warm replans", "build (second start)", "cold plan (second start)"}
+    top = "<module> (benchmarks/native_profile.py:1);main (benchmarks/native_profile.py:2)"
+    raw = "\n".join(
+        [
+            f"{top};w_fast (b.py:9);run (companion/bench.py:77);CfcScaPlanner.replan (companion/planning/p.py:1) 4",
+            f"{top};w_evaluator (b.py:8);fly (sim/evaluation/evaluate.py:1);step (sim/px4/vehicle.py:3) 6",
+            f"{top};w_first_start (b.py:4);prepare (companion/flight/plancache.py:1) 9",  # not a figure
+        ]
+    )
+    parts = script.parse_pyspy(raw)
+    assert dict(parts["warm replans"]) == {"planner": 4}
+    assert dict(parts["evaluator flight"]) == {"simulated vehicle and autopilot": 6}
+    assert set(parts) == {"warm replans", "evaluator flight"}
+    text = script.report(native, parts, "python benchmarks/native_profile.py")
     row = next(line for line in text.splitlines() if line.startswith(f"| {cats[0]} |"))
     assert row.split(" | ")[3] == "70 %"  # warm replans: 7 of 10 samples
-    assert "function evaluations in the SX virtual machine are 70 % of that" in text
+    assert "the functions (SX virtual machine) are 70 % of that" in text

@@ -371,32 +371,41 @@ class ConvexSubproblem:
         self._function(self.solvers[0])
         self.n_x = (n + 1) * nx + n * nu
 
+    @property
+    def nlp(self) -> dict[str, ca.SX]:
+        """The subproblem as CasADi's NLP dict (x, p, f, g), stage by stage."""
+        return self._nlp
+
+    def solver_options(self, solver: str) -> dict:
+        """The options :meth:`solve` creates ``solver`` (fatrop or IPOPT) with."""
+        cfg = self.config
+        opts: dict = {"print_time": False}
+        if solver == "fatrop":
+            opts.update(
+                {
+                    "structure_detection": "auto",
+                    "equality": self._equality,
+                    "fatrop.print_level": 0,
+                    "fatrop.max_iter": cfg.solver_max_iter,
+                    "fatrop.tol": cfg.solver_tol,
+                }
+            )
+        else:
+            opts.update(
+                {
+                    "ipopt.print_level": 0,
+                    "ipopt.sb": "yes",
+                    "ipopt.max_iter": cfg.fallback_max_iter,
+                    "ipopt.tol": cfg.solver_tol,
+                    "ipopt.mu_strategy": "adaptive",
+                }
+            )
+        return opts
+
     def _function(self, solver: str) -> ca.Function:
         """The subproblem's NLP solver ``solver`` (built once)."""
         if solver not in self._functions:
-            cfg = self.config
-            opts: dict = {"print_time": False}
-            if solver == "fatrop":
-                opts.update(
-                    {
-                        "structure_detection": "auto",
-                        "equality": self._equality,
-                        "fatrop.print_level": 0,
-                        "fatrop.max_iter": cfg.solver_max_iter,
-                        "fatrop.tol": cfg.solver_tol,
-                    }
-                )
-            else:
-                opts.update(
-                    {
-                        "ipopt.print_level": 0,
-                        "ipopt.sb": "yes",
-                        "ipopt.max_iter": cfg.fallback_max_iter,
-                        "ipopt.tol": cfg.solver_tol,
-                        "ipopt.mu_strategy": "adaptive",
-                    }
-                )
-            self._functions[solver] = ca.nlpsol(f"sca_{solver}", solver, self._nlp, opts)
+            self._functions[solver] = ca.nlpsol(f"sca_{solver}", solver, self._nlp, self.solver_options(solver))
         return self._functions[solver]
 
     # ------------------------------------------------------------------ solve
@@ -490,18 +499,12 @@ class ConvexSubproblem:
         ``solvers`` (of :attr:`solvers`) in turn until one succeeds; by default all of them: fatrop, then IPOPT
         where fatrop gives up. A solution that is not ``ok`` still holds the last iterate (the caller may check it).
         """
-        pv = self._params(sp)
+        args = self.solver_inputs(sp, x0)
         n, nx, nu = self.n, self.nx, self.nu
-        nxs = (n + 1) * nx
-        xg, ug = x0[:nxs].reshape(n + 1, nx), x0[nxs:].reshape(n, nu)
-        w0 = np.concatenate([np.hstack([xg[:n], ug]).ravel(), xg[n]])
-        pvec = np.concatenate(
-            [np.asarray(pv[k], dtype=float).reshape(self._par_shapes[k]).ravel(order="F") for k in self._par_shapes]
-        )
         t0 = time.perf_counter()
         for solver in self.solvers if solvers is None else solvers:
             fn = self._function(solver)
-            out = fn(x0=w0, p=pvec, lbg=self._lbg, ubg=self._ubg)
+            out = fn(**args)
             st = fn.stats()
             w = np.asarray(out["x"]).ravel()
             ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(w)))
@@ -520,6 +523,18 @@ class ConvexSubproblem:
         slack = xs[-1, 9 + nn : 9 + 2 * nn] if nn else np.zeros(0)
         objective = float(out["f"])
         return SubSolution(ok, status, int(st.get("iter_count", 0)), dt, x, xs[:, :9], us[:, :3], slack, objective)
+
+    def solver_inputs(self, sp: Subproblem, x0: np.ndarray) -> dict[str, np.ndarray]:
+        """The solver's inputs (x0, p, lbg, ubg) for the subproblem ``sp`` from the raw guess ``x0``."""
+        pv = self._params(sp)
+        n, nx, nu = self.n, self.nx, self.nu
+        nxs = (n + 1) * nx
+        xg, ug = x0[:nxs].reshape(n + 1, nx), x0[nxs:].reshape(n, nu)
+        w0 = np.concatenate([np.hstack([xg[:n], ug]).ravel(), xg[n]])
+        pvec = np.concatenate(
+            [np.asarray(pv[k], dtype=float).reshape(self._par_shapes[k]).ravel(order="F") for k in self._par_shapes]
+        )
+        return {"x0": w0, "p": pvec, "lbg": self._lbg, "ubg": self._ubg}
 
     def guess(self, states: np.ndarray, jerks: np.ndarray) -> np.ndarray:
         """A raw variable vector from (n+1, 9) states and (n, 3) jerks."""

@@ -41,16 +41,22 @@ def forget_process_caches() -> None:
     kinematic.forget()
 
 
-def companion_start(mission: Mission, planner_name: str) -> dict[str, float]:
+def companion_start(mission: Mission, planner_name: str, mark: Callable[[str], None] | None = None) -> dict[str, float]:
     """The companion's start, timed as its planner thread runs it (:mod:`companion.flight.executor`): the build
-    of the search's upper end (:func:`plancache.prepare`), the first plan, the build of the replan ladder."""
+    of the search's upper end (:func:`plancache.prepare`), the first plan, the build of the replan ladder.
+    ``mark`` (a profiler's) is told where each begins: "build", "cold", "build", then "end"."""
+    say = mark or (lambda _part: None)
     planner = make_planner(planner_name, mission)
     req = PlanRequest.initial(mission, oracle=True)
+    say("build")
     prepare_s = plancache.prepare(planner, req)
+    say("cold")
     t0 = time.perf_counter()
     plan = planner.plan(req)
     first_plan_s = time.perf_counter() - t0
+    say("build")
     ladder_s = planner.prepare_replans(plan) if hasattr(planner, "prepare_replans") and plan.usable else 0.0
+    say("end")
     return {
         "prepare_s": prepare_s,
         "first_plan_s": first_plan_s,
