@@ -114,6 +114,12 @@ def _stop_on_signals() -> threading.Event:
     return stop
 
 
+def _interrupt_on_sigterm() -> None:
+    """SIGTERM (``kill PID``) interrupts flights run in worker processes as Ctrl-C does: the workers are stopped
+    and what finished is kept (a campaign resumes from it), instead of the workers flying on orphaned."""
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+
+
 def _burst_on_sigusr1(runner: object, duration_s: float | None) -> None:
     """Fault injection (``corridor sitl --fault report-noise@…``): SIGUSR1 starts a burst of gross report errors."""
     if duration_s is None:
@@ -258,6 +264,7 @@ def cmd_sitl(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
+    _interrupt_on_sigterm()
     from sim.evaluation import report  # the evaluator flies the simulator in-process: imported by this subcommand only
 
     _mission(args.mission)
@@ -322,6 +329,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_campaign(args: argparse.Namespace) -> int:
+    _interrupt_on_sigterm()
     from companion.flight.executor import Latency
     from companion.planning.planners import PlannerKind
     from sim.campaigns import campaign  # flies the simulator in-process: imported by this subcommand only
@@ -372,6 +380,7 @@ def _predictions(text: str) -> tuple:
 
 
 def cmd_perception(args: argparse.Namespace) -> int:
+    _interrupt_on_sigterm()
     from companion.flight.executor import Latency
     from companion.planning.planners import PlannerKind
     from sim.campaigns import perception  # flies the simulator in-process: imported by this subcommand only

@@ -284,16 +284,30 @@ def test_the_tracker_comparison_is_computed_from_paired_rows() -> None:
     assert "| m | constant_velocity |" not in text  # flown at one margin only
 
 
+def _default_sigint() -> None:
+    # a terminal's foreground job has Ctrl-C at its default; pytest-xdist's workers (and a shell's background
+    # jobs) ignore SIGINT, and a Python started with it ignored never raises KeyboardInterrupt
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.slow
-def test_ctrl_c_stops_a_campaign_at_once_keeping_the_flights_it_finished(tmp_path: Path) -> None:
-    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) ends a two-worker campaign within
-    seconds, not after every flight asked for: the exit code is 130, nothing of it is left running, and the
-    rows on disk are whole, so the same command resumes from them."""
+@pytest.mark.parametrize("how", ["ctrl-c", "kill"])
+def test_an_interrupted_campaign_stops_at_once_keeping_the_flights_it_finished(tmp_path: Path, how: str) -> None:
+    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) or ``kill PID`` (SIGTERM to the
+    campaign's process alone) ends a two-worker campaign within seconds, not after every flight asked for: the
+    exit code is 130, nothing of it is left running, and the rows on disk are whole, so the same command
+    resumes from them."""
     out = tmp_path / "campaign"
     cmd = [sys.executable, "-m", "companion.cli", "campaign", "random", "--missions", "4", "--seed", "2"]
     cmd += ["--out", str(out), "--workers", "2", "--latency", "deterministic"]
     proc = subprocess.Popen(
-        cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+        cmd,
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+        preexec_fn=_default_sigint,
     )
     runs = out / "runs"
     deadline = time.monotonic() + 600.0
@@ -302,7 +316,10 @@ def test_ctrl_c_stops_a_campaign_at_once_keeping_the_flights_it_finished(tmp_pat
             assert proc.poll() is None, proc.communicate()
             assert time.monotonic() < deadline, "no flight finished in 600 s"
             time.sleep(0.5)
-        os.killpg(proc.pid, signal.SIGINT)
+        if how == "ctrl-c":
+            os.killpg(proc.pid, signal.SIGINT)
+        else:
+            os.kill(proc.pid, signal.SIGTERM)
         t0 = time.monotonic()
         _, err = proc.communicate(timeout=60.0)
         stopped_s = time.monotonic() - t0
