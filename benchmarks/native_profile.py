@@ -31,6 +31,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from companion import bench
@@ -108,9 +109,17 @@ class Timeline:
         return None if i < 0 else self.names.get(self.marks[i][1:])
 
 
-def parse_perf(text: str, timeline: Timeline) -> dict[str, collections.Counter]:
-    """``perf script -F time,ip,sym,dso`` → figure → category counter (and ``leaf:`` + function counts)."""
-    out: dict[str, collections.Counter] = {}
+@dataclass
+class Native:
+    """One figure's perf samples: counts per category (:data:`CATEGORIES`) and per function (``sym (library)``)."""
+
+    categories: collections.Counter = field(default_factory=collections.Counter)
+    functions: collections.Counter = field(default_factory=collections.Counter)
+
+
+def parse_perf(text: str, timeline: Timeline) -> dict[str, Native]:
+    """``perf script -F time,ip,sym,dso`` → figure → its samples."""
+    out: dict[str, Native] = {}
     for line in text.splitlines():
         m = _PERF_LINE.match(line)
         if not m:
@@ -118,9 +127,9 @@ def parse_perf(text: str, timeline: Timeline) -> dict[str, collections.Counter]:
         name = timeline.figure(float(m["t"]))
         if name is None:
             continue
-        c = out.setdefault(name, collections.Counter())
-        c[category(m["sym"], m["dso"])] += 1
-        c["leaf:" + f"{m['sym'][:80]} ({Path(m['dso']).name})"] += 1
+        c = out.setdefault(name, Native())
+        c.categories[category(m["sym"], m["dso"])] += 1
+        c.functions[f"{m['sym'][:80]} ({Path(m['dso']).name})"] += 1
     return out
 
 
@@ -165,10 +174,11 @@ def _pyspy_figure(frames: list[str]) -> str | None:
     return None
 
 
-def report(native: dict[str, collections.Counter], parts: dict[str, collections.Counter], command: str) -> str:
+def report(native: dict[str, Native], parts: dict[str, collections.Counter], command: str) -> str:
     """The Markdown report: every share computed from the samples."""
     names = list(FIGURES)
-    totals = {n: sum(v for k, v in native.get(n, {}).items() if not k.startswith("leaf:")) for n in names}
+    counts = {n: native.get(n, Native()).categories for n in names}
+    totals = {n: sum(counts[n].values()) for n in names}
     lines = [
         "# Where the time goes: the speed table profiled",
         "",
@@ -183,7 +193,7 @@ def report(native: dict[str, collections.Counter], parts: dict[str, collections.
         "|---|" + "---|" * len(names),
     ]
     for k in CATEGORIES:
-        cells = [f"{100 * native.get(n, {}).get(k, 0) / totals[n]:.0f} %" if totals[n] else "–" for n in names]
+        cells = [f"{100 * counts[n][k] / totals[n]:.0f} %" if totals[n] else "–" for n in names]
         lines.append(f"| {k} | " + " | ".join(cells) + " |")
     lines.append("| samples | " + " | ".join(str(totals[n]) for n in names) + " |")
     lines += ["", "## Python: which part of the program", ""]
@@ -196,12 +206,11 @@ def report(native: dict[str, collections.Counter], parts: dict[str, collections.
     lines.append("| samples | " + " | ".join(str(ptotals[n]) for n in names) + " |")
     lines += ["", "## Per figure", ""]
     for n in names:
-        c, total = native.get(n, collections.Counter()), totals[n]
+        c, total = counts[n], totals[n]
         if not total:
             lines.append(f"- **{n}**: no samples.")
             continue
-        cats = collections.Counter({k: c[k] for k in CATEGORIES})
-        first, most = cats.most_common(1)[0]
+        first, most = c.most_common(1)[0]
         solver = c[CATEGORIES[0]] + c[CATEGORIES[1]] + c[CATEGORIES[2]]
         text = f"- **{n}**: the largest share is {first} ({100 * most / total:.0f} %)"
         if solver:
@@ -209,7 +218,7 @@ def report(native: dict[str, collections.Counter], parts: dict[str, collections.
                 f"; the problem's functions and the solvers together are {100 * solver / total:.0f} %, and the "
                 f"functions (SX virtual machine) are {100 * c[CATEGORIES[0]] / solver:.0f} % of that"
             )
-        leaves = collections.Counter({k[5:]: v for k, v in c.items() if k.startswith("leaf:")}).most_common(3)
+        leaves = native[n].functions.most_common(3)
         text += ". Hottest functions: " + ", ".join(f"`{k}` {100 * v / total:.0f} %" for k, v in leaves) + "."
         lines.append(text)
     return "\n".join(lines).rstrip() + "\n"

@@ -12,6 +12,15 @@ from sim.evaluation.speed import TARGETS, score
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _benchmark_script(name: str):
+    """``benchmarks/<name>.py`` loaded as a module (the benchmarks are scripts, not a package)."""
+    spec = importlib.util.spec_from_file_location(f"{name}_script", ROOT / "benchmarks" / f"{name}.py")
+    assert spec and spec.loader
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    return script
+
+
 def _values(scale: float) -> dict[str, float]:
     """Every figure at ``scale`` × its target."""
     return {name: target * scale for name, (_before, target, _larger) in TARGETS.items()}
@@ -33,10 +42,7 @@ def test_the_gain_is_above_one_when_the_figure_improved() -> None:
 
 
 def test_the_benchmark_script_prints_every_figure_and_counts_what_is_met() -> None:
-    spec = importlib.util.spec_from_file_location("speed_script", ROOT / "benchmarks" / "speed.py")
-    assert spec and spec.loader
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = _benchmark_script("speed")
     values = _values(2.0)
     text = script.table({"mission": "reference", "figures": score(values)}, "corridor bench m.toml")
     assert text.count("\n| ") == len(TARGETS) + 1  # header and one row per figure
@@ -44,19 +50,11 @@ def test_the_benchmark_script_prints_every_figure_and_counts_what_is_met() -> No
     assert f"{met} of {len(TARGETS)} targets met." in text
 
 
-def _profile_script():
-    spec = importlib.util.spec_from_file_location("native_profile", ROOT / "benchmarks" / "native_profile.py")
-    assert spec and spec.loader
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
-    return script
-
-
 def test_the_profile_attributes_samples_to_their_figure_and_category() -> None:
     """Synthetic perf and py-spy samples: each lands in its figure (by its time between the child's marks, or by
     its workload's frame), in the category of its library or the part of its innermost project frame, and the
     report's shares are computed from those counts."""
-    script = _profile_script()
+    script = _benchmark_script("native_profile")
     timeline = script.Timeline(
         [
             (10.0, "cfc-sca-fast", "build"),
@@ -78,9 +76,10 @@ def test_the_profile_attributes_samples_to_their_figure_and_category() -> None:
     )
     native = script.parse_perf(perf, timeline)
     cats = script.CATEGORIES
-    assert {k: v for k, v in native["warm replans"].items() if not k.startswith("leaf:")} == {cats[0]: 7, cats[1]: 3}
-    assert native["build (second start)"][cats[3]] == 1
-    assert native["cold plan (second start)"][cats[5]] == 1
+    assert dict(native["warm replans"].categories) == {cats[0]: 7, cats[1]: 3}
+    assert native["warm replans"].functions.most_common(1) == [("casadi::SXFunction::eval (libcasadi.so.3.7)", 7)]
+    assert native["build (second start)"].categories[cats[3]] == 1
+    assert native["cold plan (second start)"].categories[cats[5]] == 1
     assert set(native) == {"warm replans", "build (second start)", "cold plan (second start)"}
     top = "<module> (benchmarks/native_profile.py:1);main (benchmarks/native_profile.py:2)"
     raw = "\n".join(
