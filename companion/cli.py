@@ -47,7 +47,9 @@ def cmd_plan(args: argparse.Namespace) -> int:
     mission = _mission(args.mission, args.node_power_mw)
     planner = make_planner(args.planner, mission)
     req = PlanRequest.initial(mission, oracle=args.oracle)
-    plan = planner.plan(req)
+    from companion.flight.interrupt import interruptible
+
+    plan = interruptible(lambda: planner.plan(req), name="plan")
     if args.out:
         _write_json(args.out, plan.to_json(mission))
     ratio = plan.mission_time_s / plan.lower_bound_s
@@ -88,15 +90,19 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     from companion import bench
+    from companion.flight.interrupt import interruptible
 
     mission = _mission(args.mission, args.node_power_mw)
     if args.planner is None:  # every figure of the speed table (flies the evaluator: imported here only)
         from sim.evaluation import speed
 
-        figures = speed.figures(mission, lambda what: print(f"bench: {what}", file=sys.stderr, flush=True))
+        def say(what: str) -> None:
+            print(f"bench: {what}", file=sys.stderr, flush=True)
+
+        figures = interruptible(lambda: speed.figures(mission, say), name="bench")
         print(json.dumps(figures, indent=1))
         return EXIT_OK
-    result = bench.run(mission, args.planner, args.max_replans)
+    result = interruptible(lambda: bench.run(mission, args.planner, args.max_replans), name="bench")
     print(json.dumps(result, indent=1))
     return EXIT_OK if result["status"] in ("optimal", "feasible") else EXIT_FAILED
 
@@ -777,6 +783,15 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_FAILED
     except KeyboardInterrupt:
         print("corridor: interrupted", file=sys.stderr)
+        from companion.flight.interrupt import abandoned
+
+        if abandoned():
+            # a computation abandoned in its thread is still in CasADi: the interpreter's exit would destroy what it
+            # uses under it (the process aborted: "pure virtual method called"), so the process ends here
+            logging.shutdown()
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(130)
         return 130
 
 

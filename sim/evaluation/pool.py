@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from companion.flight.executor import Latency
+from companion.flight.interrupt import interruptible
 from companion.model.mission import Mission
 from sim.evaluation.evaluate import Run, fly
 
@@ -94,7 +95,8 @@ def run_flights(
         for k, f in enumerate(flights):
             if progress:
                 progress(k, len(flights), f.label, time.perf_counter() - t0)
-            out.append(fly_one(f))
+            # in a thread, so that Ctrl-C and SIGTERM reach this one (see companion.flight.interrupt)
+            out.append(interruptible(lambda f=f: fly_one(f), name=f"flight {k}"))
             if on_result:
                 on_result(k, out[-1])
         if progress:
