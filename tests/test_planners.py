@@ -15,6 +15,8 @@ from conftest import MISSIONS, mission_dict
 from companion.model.mission import Mission
 from companion.planning.kinematic import kinematic_limit
 from companion.planning.planners import (
+    COLD_REPLAN_TOLERANCE,
+    FAST_GRID,
     IMPROVEMENT,
     LONG_GRID_AFTER_S,
     PLANNERS,
@@ -392,6 +394,31 @@ def test_the_search_gallops_up_to_the_horizon_the_bisection_down_finds(
         for k in (down.paper_slots, correct(direct_initial_path(req), req).slots)
     ]
     assert max(p[0] for p in down.probes) == min(seeds) * coarse.interval_slots
+
+
+@pytest.mark.slow
+def test_a_cold_replan_in_flight_stops_within_its_tolerance_of_the_full_search(reference: Mission) -> None:
+    """From the same moving start, a cold replan (bisection to :data:`COLD_REPLAN_TOLERANCE` of its horizon, no
+    polish) and a first plan's full search (bisection to the interval, polished) agree to within the tolerance;
+    the cold one solves less, and its plan meets every constraint by the independent checks."""
+    planner = make_planner("cfc-sca-fast", reference)
+    req = PlanRequest.initial(reference, oracle=True)
+    plan = planner.plan(req)
+    t = 5.0
+    owed = req.remaining_bits * 2.0  # more than the plan collects: the search must find a longer horizon
+    warm = replace(req, start=plan.trajectory.sample(t), t0_s=t, remaining_bits=owed)
+    full = planner.plan(warm)
+    cold = cold_replan(planner, warm)
+    assert full.usable and cold.usable, (full.detail, cold.detail)
+    interval_s = FAST_GRID.interval_slots * reference.planner.slot_s
+    assert full.mission_time_s - 1e-6 <= cold.mission_time_s
+    assert cold.mission_time_s <= full.mission_time_s * (1.0 + COLD_REPLAN_TOLERANCE) + interval_s + 1e-6
+    assert cold.iterations < full.iterations
+    truth = mission_dict(REFERENCE)
+    data = cold.to_json(reference)
+    bad = [v for v in violations(truth, data) if "start" not in v]
+    assert [v for v in bad if not v.startswith("node")] == []
+    assert expected_data_bits(truth, data)["n1"] >= 0.99 * owed[0]  # the true motion: the oracle's
 
 
 @pytest.mark.slow

@@ -87,6 +87,11 @@ LONGEST_SLACK = 0.02
 #: more often and IPOPT takes over for 10–30 s a solve; their flights' replans came back too late to be flown. The
 #: reference mission (direct seed 61 s), multi-node (127 s) and the one-node hard missions stay on the 1 s grid.
 LONG_GRID_AFTER_S = 150.0
+#: A cold replan in flight stops bisecting once its bracket is within this share of the horizon it holds (a first
+#: plan bisects to the interval), and its plan is not polished: the warm replans that follow carry its SCA on. Its
+#: solving is flight time spent on an old plan: five-node random missions' cold replans took 20–60 s, and 9 of their
+#: flights timed out.
+COLD_REPLAN_TOLERANCE = 0.05
 
 
 class PlannerError(RuntimeError):
@@ -168,6 +173,7 @@ class CfcScaPlanner:
         self._earlier_gap = SHORTEN_EVERY
         self._sigmas = mission.planner.uncertainty_sigmas  # the margin of the plan being made (see _plan)
         self._solved_sizes: set[tuple[ScaConfig, int]] = set()  # what the search being made solved (see _bisect)
+        self._tolerance = 0.0  # the bisection's bracket, × its horizon, of the search being made (see _plan_at)
 
     # ---------------------------------------------------------------- helpers
     def problem(self, config: ScaConfig, intervals: int) -> ConvexSubproblem:
@@ -442,8 +448,9 @@ class CfcScaPlanner:
         when that carries at most :data:`REUSE_RATIO` × the intervals the probe uses: building a size costs
         about what a probe's solves on it do (random-1-0016's first plan built 220 intervals, 16 s, for one probe
         of 168 that fell short in one solve of 3 s; on its 297 it would have taken about 4 s). Only this
-        search's sizes count, not what happens to be built, so a plan does not depend on what came before it."""
-        while hi - lo > 1:
+        search's sizes count, not what happens to be built, so a plan does not depend on what came before it.
+        A cold replan in flight stops within :data:`COLD_REPLAN_TOLERANCE` of the horizon it holds."""
+        while hi - lo > max(1, math.floor(self._tolerance * hi)):
             mid = (lo + hi) // 2
             reuse = [size for c, size in self._solved_sizes if c == cfg and mid <= size <= REUSE_RATIO * mid]
             size = min(reuse) if reuse else mid
@@ -662,6 +669,7 @@ class CfcScaPlanner:
         ``previous``: the plan flown on if this one fails (see :meth:`_improved`)."""
         t_start = time.perf_counter()
         self._solved_sizes = set()
+        self._tolerance = 0.0 if refine else COLD_REPLAN_TOLERANCE
         dt = self.mission.planner.slot_s
         path = self.initial(req)
         cfg = self.cold_grid(req, path)
@@ -692,8 +700,9 @@ class CfcScaPlanner:
             detail = "infeasible: " + "; ".join(why) if why else last.reason
             log.warning("%s: no feasible plan (%s)", self.name, detail)
             return self._result(req, last, SolveStatus.FAILED, t_start, stats, path.position_m, paper_slots, detail)
-        if not self.fixed_horizon:
-            # the plan is verified already: IPOPT takes over only where it is cheap (see FALLBACK_MAX_INTERVALS)
+        if not self.fixed_horizon and refine:
+            # the plan is verified already: IPOPT takes over only where it is cheap (see FALLBACK_MAX_INTERVALS);
+            # a cold replan in flight is not polished (see COLD_REPLAN_TOLERANCE)
             polish = self._probe(
                 req, cfg, best_n, best.trajectory.position_m, best_n, cfg.max_iterations, False, _cheap_fallback(best_n)
             )
