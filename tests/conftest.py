@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import sys
 import tomllib
 from pathlib import Path
@@ -16,6 +17,13 @@ MISSIONS = ROOT / "missions"
 @pytest.fixture
 def reference_path() -> Path:
     return MISSIONS / "reference.toml"
+
+
+def default_sigint() -> None:
+    """A child process's SIGINT at its default, as a terminal's foreground job has it (``preexec_fn``): pytest-xdist's
+    workers ignore SIGINT, their children inherit that, and a Python started with it ignored never raises
+    KeyboardInterrupt."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def mission_dict(path: Path, node_power_mw: float | None = None) -> dict:

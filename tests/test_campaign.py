@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import MISSIONS, ROOT
+from conftest import MISSIONS, ROOT, default_sigint
 
 from companion.model.mission import Mission, MotionKind, Prediction
 from sim.campaigns import campaign, montecarlo
@@ -284,12 +284,6 @@ def test_the_tracker_comparison_is_computed_from_paired_rows() -> None:
     assert "| m | constant_velocity |" not in text  # flown at one margin only
 
 
-def _default_sigint() -> None:
-    # a terminal's foreground job has Ctrl-C at its default; pytest-xdist's workers (and a shell's background
-    # jobs) ignore SIGINT, and a Python started with it ignored never raises KeyboardInterrupt
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("how", ["ctrl-c", "kill"])
 def test_an_interrupted_campaign_stops_at_once_keeping_the_flights_it_finished(tmp_path: Path, how: str) -> None:
@@ -307,7 +301,7 @@ def test_an_interrupted_campaign_stops_at_once_keeping_the_flights_it_finished(t
         stderr=subprocess.PIPE,
         text=True,
         start_new_session=True,
-        preexec_fn=_default_sigint,
+        preexec_fn=default_sigint,
     )
     runs = out / "runs"
     deadline = time.monotonic() + 600.0

@@ -10,15 +10,9 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import ROOT, default_sigint
 
 from companion.flight.interrupt import interruptible
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _default_sigint() -> None:
-    # as a terminal's foreground job has it (pytest-xdist's workers ignore SIGINT, and their children inherit that)
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def test_interruptible_returns_the_result_and_raises_the_exception_of_its_computation() -> None:
@@ -54,7 +48,7 @@ def test_a_signal_during_a_solve_stops_a_one_process_command(tmp_path: Path, com
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        preexec_fn=_default_sigint,
+        preexec_fn=default_sigint,
     )
     try:
         time.sleep(8.0)

@@ -18,8 +18,9 @@ T = TypeVar("T")
 
 #: How often the waiting main thread wakes (s); a signal interrupts the wait anyway.
 POLL_S = 0.2
-#: The computations not finished yet, by thread name (their own flag: a ``Thread.join`` interrupted by the
-#: signal leaves the thread marked as stopped while it still runs, CPython 3.11).
+#: The computations not finished yet, each by the Event it sets when done (a flag of their own, not the
+#: thread's: a ``Thread.join`` interrupted by the signal leaves the thread marked as stopped while it still
+#: runs, CPython 3.11).
 _running: set[threading.Event] = set()
 
 
