@@ -5,7 +5,10 @@ Run by tests/test_sim_mavsdk3.py with the Python of a separate environment that 
 mission, body-frame offboard velocity, return to launch; prints one JSON line of
 what MAVSDK reported, for the test to check against ground truth.
 
-Usage: python mavsdk3_client.py PORT LAT0 LON0 ALT0   (home's geodetic position)
+Usage: python mavsdk3_client.py PORT GRPC_PORT LAT0 LON0 ALT0
+
+PORT is the simulator's MAVLink port, GRPC_PORT a free TCP port for the mavsdk_server this script starts (its
+default, 50051, may be taken by another process), LAT0 LON0 ALT0 home's geodetic position.
 """
 
 import asyncio
@@ -26,9 +29,9 @@ def offset(lat0, lon0, north_m, east_m):
     return lat0 + north_m / M_PER_DEG, lon0 + east_m / (M_PER_DEG * math.cos(math.radians(lat0)))
 
 
-async def main(port, lat0, lon0, alt0):
+async def main(port, grpc_port, lat0, lon0, alt0):
     out = {}
-    drone = System()
+    drone = System(port=grpc_port)
     await drone.connect(system_address=f"udpin://127.0.0.1:{port}")
     await first(drone.core.connection_state(), lambda s: s.is_connected, 20.0)
     await first(drone.telemetry.health(), lambda h: h.is_global_position_ok and h.is_home_position_ok)
@@ -85,4 +88,4 @@ async def main(port, lat0, lon0, alt0):
 
 
 if __name__ == "__main__":
-    asyncio.run(main(int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])))
+    asyncio.run(main(int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4]), float(sys.argv[5])))

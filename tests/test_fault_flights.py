@@ -34,6 +34,15 @@ def fly(tmp_path: Path, *faults: str, mission: Path = REFERENCE) -> tuple[Path, 
     return out, summary
 
 
+def jump_context(out: Path, summary: dict) -> str:
+    """What a failed jump assertion needs: the loop's counts and the companion's log around the jump."""
+    keys = ("setpoint_rejoins", "setpoint_max_rejoin_m", "replans_from_measured", "recoveries")
+    counts = {k: summary.get(k) for k in keys}
+    counts["jump_mission_s"] = json.loads((out / "companion.json").read_text()).get("setpoint_max_jump_mission_s")
+    log = (out / "companion.log").read_text().splitlines() if (out / "companion.log").exists() else []
+    return f"{counts}\n" + "\n".join(line for line in log if "WARN" in line or "plan" in line)[-6000:]
+
+
 def modes_between(out: Path, summary: dict, t0: float, t1: float) -> set[str]:
     start = json.loads((out / "companion.json").read_text())["mission_start_wall_s"]
     return {r["mode"] for r in truth_rows(out) if start + t0 <= r["wall_s"] <= start + t1}
@@ -67,7 +76,7 @@ def test_planner_errors_keep_the_plan(tmp_path: Path) -> None:
     check_flight(out)
     response = summary["faults"][0]["response"]
     assert response["planner_errors"] == 3 and len(response["injected_faults"]) == 3
-    assert summary["setpoint_max_jump_m"] < 0.5  # the stream kept following the current plan
+    assert summary["setpoint_max_jump_m"] < 0.5, jump_context(out, summary)  # it kept following the plan
 
 
 def test_planner_stall_is_re_anchored(tmp_path: Path) -> None:
@@ -76,7 +85,9 @@ def test_planner_stall_is_re_anchored(tmp_path: Path) -> None:
     response = summary["faults"][0]["response"]
     (stall,) = response["injected_faults"]
     assert stall["stalled_s"] > 0.5
-    assert summary["setpoint_max_jump_m"] < 0.5
+    # the late plan joined the stream; a plan from the vehicle's measured state (a vehicle that fell behind on a
+    # loaded machine) moves the setpoint back to the vehicle on purpose and is counted apart, as a rejoin
+    assert summary["setpoint_max_jump_m"] < 0.5, jump_context(out, summary)
 
 
 def test_companion_killed_and_restarted_carries_on(tmp_path: Path) -> None:

@@ -147,8 +147,10 @@ def test_a_headwind_is_corrected_by_replanning_from_the_measured_state() -> None
     assert s["replans_from_measured"] >= 1
     calm = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC).summary
     assert calm["replans_from_measured"] == 0
-    assert calm["setpoint_max_jump_m"] < 0.5  # every adopted plan joins the stream where it is
-    assert s["setpoint_max_jump_m"] > calm["setpoint_max_jump_m"]  # the windy flight's setpoints moved to the vehicle
+    assert calm["setpoint_max_jump_m"] < 0.5 and calm["setpoint_rejoins"] == 0  # every plan joins the stream
+    # the windy flight's setpoints moved back to the vehicle, at the switches to its plans from there, and only then
+    assert s["setpoint_rejoins"] >= 1 and s["setpoint_max_rejoin_m"] > 3.0  # (beyond tracking_error_m)
+    assert s["setpoint_max_jump_m"] < 0.5
 
 
 class Outage:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 from pathlib import Path
 
@@ -18,6 +19,7 @@ from simproc import SimProcess
 
 from companion.model import frames
 from companion.model.mission import Mission
+from companion.sitl import free_port
 
 pytestmark = pytest.mark.sitl
 
@@ -29,9 +31,11 @@ CLIENT = Path(__file__).with_name("mavsdk3_client.py")
 def test_mavsdk3_grpc_api_goto_mission_body_offboard_return(tmp_path: Path) -> None:
     mission = Mission.from_file(MISSIONS / "reference.toml")
     lat0, lon0, alt0 = frames.enu_to_geodetic(mission.origin, (0.0, 0.0, 0.0))
+    # mavsdk_server's own default port (50051) was taken on a CI machine once; the client failed to bind and hung
+    grpc_port = free_port(socket.SOCK_STREAM)
     with SimProcess(MISSIONS / "reference.toml", tmp_path, truth=True) as sim:
         proc = subprocess.run(
-            [str(PYTHON), str(CLIENT), str(sim.mavlink_port), repr(lat0), repr(lon0), repr(alt0)],
+            [str(PYTHON), str(CLIENT), str(sim.mavlink_port), str(grpc_port), repr(lat0), repr(lon0), repr(alt0)],
             capture_output=True,
             text=True,
             timeout=400,

@@ -203,7 +203,10 @@ class Stats:
     first_plan_s: float | None = None
     mission_start_s: float | None = None
     completed_s: float | None = None
-    setpoint_max_jump_m: float = 0.0
+    setpoint_max_jump_m: float = 0.0  # the largest move of the stream its velocity does not explain, rejoins apart
+    setpoint_max_jump_at_s: float | None = None  # when (loop clock, s)
+    setpoint_rejoins: int = 0  # switches to a plan from the vehicle's measured state: a jump back to the vehicle
+    setpoint_max_rejoin_m: float = 0.0
     recoveries: int = 0
     stale_plans: int = 0  # results of requests made before a recovery: dropped
     link_losses: int = 0
@@ -267,6 +270,7 @@ class FlightLoop:
         self.plan: Plan | None = None
         self.next_plans: list[Plan] = []  # adopted, waiting for their t0, in order of t0
         self._measured_request: PlanRequest | None = None  # the request in flight, if it starts from the vehicle
+        self._rejoining: list[Plan] = []  # adopted plans from the measured state the stream has not switched to
         self.stats = Stats()
         self._started = False
         self._phase_since: float | None = None
@@ -371,8 +375,11 @@ class FlightLoop:
         if now < self._next_setpoint:
             return
         self._next_setpoint = max(self._next_setpoint + 1.0 / self.cfg.setpoint_hz, now)
+        rejoin = False
         while self.next_plans and now >= self.next_plans[0].t0_s:
             self.plan = self.next_plans.pop(0)
+            rejoin = any(p is self.plan for p in self._rejoining)
+            self._rejoining = [p for p in self._rejoining if p is not self.plan]
         plan = self.plan
         if plan is not None and now >= plan.t0_s:
             s = plan.trajectory.sample(now - plan.t0_s)
@@ -385,7 +392,11 @@ class FlightLoop:
             p0, v0, t_prev = self._last_setpoint
             dt = now - t_prev
             jump = float(np.linalg.norm(p - (p0 + 0.5 * (v0 + v) * dt)))
-            self.stats.setpoint_max_jump_m = max(self.stats.setpoint_max_jump_m, jump)
+            if rejoin:  # meant: the plan starts where the vehicle is, off the stream by the tracking error
+                self.stats.setpoint_rejoins += 1
+                self.stats.setpoint_max_rejoin_m = max(self.stats.setpoint_max_rejoin_m, jump)
+            elif jump > self.stats.setpoint_max_jump_m:
+                self.stats.setpoint_max_jump_m, self.stats.setpoint_max_jump_at_s = jump, now
         self._last_setpoint = (np.asarray(p, float), np.asarray(v, float), now)
         self.stats.setpoint_times.append(now)
 
@@ -512,6 +523,8 @@ class FlightLoop:
             self.plan = plan
         else:
             self.next_plans = [p for p in self.next_plans if p.t0_s < plan.t0_s] + [plan]
+            if req is self._measured_request:
+                self._rejoining = [p for p in self._rejoining if any(p is q for q in self.next_plans)] + [plan]
         self._pending_anchor = None
         self.stats.replans_adopted += 1
         self.stats.replans_improved += plan.status is SolveStatus.IMPROVED
@@ -872,6 +885,7 @@ class FlightLoop:
         self._generation += 1
         self.sink("event", text=f"recovering: {why}; holding, then replanning from the vehicle", level="WARN")
         self.plan, self.next_plans, self._pending_anchor, self._measured_request = None, [], None, None
+        self._rejoining = []
         self._pending_first, self._next_first, self._resuming, self._early = False, now, True, None
         self._last_setpoint = None
         if self.link.telemetry.position_m is not None and self.link.telemetry.velocity_m_s is not None:
@@ -1005,6 +1019,13 @@ class FlightLoop:
             "setpoint_max_gap_ms": float(gaps.max() * 1e3) if gaps.size else None,
             "first_setpoint_wall_s": float(times[0]) if times.size else None,
             "setpoint_max_jump_m": s.setpoint_max_jump_m,
+            "setpoint_max_jump_mission_s": (
+                s.setpoint_max_jump_at_s - s.mission_start_s
+                if s.setpoint_max_jump_at_s is not None and s.mission_start_s is not None
+                else None
+            ),
+            "setpoint_rejoins": s.setpoint_rejoins,
+            "setpoint_max_rejoin_m": s.setpoint_max_rejoin_m,
             "recoveries": s.recoveries,
             "stale_plans": s.stale_plans,
             "link_losses": s.link_losses,
