@@ -26,10 +26,18 @@ def clearance_m(points_m: np.ndarray, obstacles: tuple[Obstacle, ...], safe_dist
     Returns (K,), +inf where there are no obstacles.
     """
     pts = np.atleast_2d(points_m)
-    out = np.full(pts.shape[0], np.inf)
+    return clearance_xyz_m(pts[:, 0], pts[:, 1], pts[:, 2], obstacles, safe_distance_m)
+
+
+def clearance_xyz_m(
+    x_m: np.ndarray, y_m: np.ndarray, z_m: np.ndarray, obstacles: tuple[Obstacle, ...], safe_distance_m: float
+) -> np.ndarray:
+    """:func:`clearance_m` of points given as their ENU coordinates, three arrays of one shape (any), m; returns
+    that shape. For callers that hold coordinates as planes (dwa's candidates, (C, H) each)."""
+    out = np.full(np.shape(x_m), np.inf)
     for ob in obstacles:
-        horiz = np.hypot(pts[:, 0] - ob.center_m[0], pts[:, 1] - ob.center_m[1]) - ob.radius_m - safe_distance_m
-        vert = pts[:, 2] - ob.height_m - safe_distance_m
+        horiz = np.hypot(x_m - ob.center_m[0], y_m - ob.center_m[1]) - ob.radius_m - safe_distance_m
+        vert = z_m - ob.height_m - safe_distance_m
         out = np.minimum(out, np.maximum(horiz, vert))
     return out
 
