@@ -258,7 +258,8 @@ class DwaPlanner:
         mag = np.minimum(u.max_speed_m_s, np.sqrt(2 * cfg.stop_accel_fraction * u.max_accel_m_s2 * dist))
         v_des = to / np.maximum(dist, 1e-6) * np.minimum(mag, 1.0 * dist)
         err = vel - v_des
-        score = -cfg.velocity_weight * np.mean(np.sum(err * err, axis=1), axis=1) / u.max_speed_m_s**2
+        err2 = err[:, 0] ** 2 + err[:, 1] ** 2 + err[:, 2] ** 2  # (C, H)
+        score = -cfg.velocity_weight * np.mean(err2, axis=1) / u.max_speed_m_s**2
         score -= cfg.control_weight * np.sum(jerk**2, axis=1) / cfg.max_jerk_m_s3**2
         score -= cfg.progress_weight * dist[:, 0, -1] / max(d, 1.0)
         if left:
