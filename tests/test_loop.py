@@ -409,6 +409,7 @@ def test_the_first_plan_waits_for_tracks_that_know_their_velocity(monkeypatch: p
     assert asked, s["exit"]
     now, req = asked[0]
     assert all(hasattr(m, "track") for m in (*req.nodes, *req.jammers))  # every entity reported
+    assert req.accept_short  # a first plan sets off short of data rather than not at all
     assert _velocity_sigma_m_s(req) <= limit
     assert req.t0_s > now  # still asked during the climb, timed for its end
 

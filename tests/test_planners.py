@@ -549,3 +549,25 @@ def _collected(truth: dict, plan_json: dict, from_s: float, to_s: float) -> np.n
         rate = expected_rate_bps(truth, i, w[mask], t[mask])
         got.append(float(np.sum(np.where(rate >= truth["radio"]["min_rate_bps"], rate, 0.0)) * plan_json["slot_s"]))
     return np.array(got)
+
+
+@pytest.mark.slow
+def test_a_first_plan_sets_off_short_of_data_when_no_plan_collects_it_all(reference: Mission) -> None:
+    """With too little time left for the whole of n1's data, ``plan`` fails; a flight's first plan
+    (``PlanRequest.accept_short``) is the attempt least short of data, flown ``improved``: within the limits, to
+    the end, collecting more than holding at the start would, by the independent check."""
+    data = mission_dict(REFERENCE)
+    req = replace(PlanRequest.initial(reference, oracle=True), max_duration_s=50.0)
+    assert not make_planner("cfc-sca-fast", reference).plan(req).usable
+    plan = make_planner("cfc-sca-fast", reference).plan(replace(req, accept_short=True))
+    assert plan.status is SolveStatus.IMPROVED and plan.usable, plan.detail
+    assert "set off short of data" in plan.detail
+    out = plan.to_json(reference)
+    assert [v for v in violations(data, out) if not v.startswith("node n1 gets ")] == []  # short, within limits
+    got = expected_data_bits(data, out)["n1"]
+    assert 0.0 < got < reference.nodes[0].data_bits
+    t_s = np.asarray(out["t_s"])
+    start_m = np.asarray(reference.uav.start_m)
+    held = {"t_s": t_s.tolist(), "position_m": np.tile(start_m, (t_s.size, 1)).tolist(), "slot_s": out["slot_s"]}
+    assert got > expected_data_bits(data, held)["n1"]
+    assert np.linalg.norm(np.asarray(out["position_m"])[-1] - np.asarray(reference.uav.end_m)) < 1.0

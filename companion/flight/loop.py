@@ -612,7 +612,8 @@ class FlightLoop:
             return
         start = KinematicState.at_rest(self._hold_m if self._resuming else self.mission.uav.start_m)
         self._pending_first = True
-        req = self._request(start, now + max(self.lead_s(RequestKind.FIRST), eta_s))
+        # it sets off short of data when no plan collects it all: the replans go after the rest (see Plan.usable)
+        req = replace(self._request(start, now + max(self.lead_s(RequestKind.FIRST), eta_s)), accept_short=True)
         self._climb_request = req if self.phase is not Phase.FLY else None
         self._send(RequestKind.FIRST, req, None, now)
 

@@ -92,6 +92,8 @@ LONG_GRID_AFTER_S = 150.0
 #: solving is flight time spent on an old plan: five-node random missions' cold replans took 20–60 s, and 9 of their
 #: flights timed out.
 COLD_REPLAN_TOLERANCE = 0.05
+#: Where a jammer that moves is put (ENU m) to ask whether the evidence against a mission is its doing alone.
+AWAY_M = (1.0e9, 1.0e9, 0.0)
 
 
 class PlannerError(RuntimeError):
@@ -620,7 +622,9 @@ class CfcScaPlanner:
 
     # ------------------------------------------------------------------- API
     def plan(self, req: PlanRequest) -> Plan:
-        return self._plan(req, refine=True, explain=True)
+        """A cold plan that collects every node's data, or failed; with ``req.accept_short`` (a flight's first plan)
+        the attempt least short of data when it beats holding at the start (``improved``, see :meth:`_improved`)."""
+        return self._plan(req, refine=True, explain=True, from_rest=req.accept_short)
 
     def plan_cold(self, req: PlanRequest, previous: Plan | None = None) -> Plan:
         """A cold replan in flight: the coarse search only (the fine grid takes seconds), not widened past the
@@ -631,7 +635,9 @@ class CfcScaPlanner:
         ``previous`` (the plan the loop flies on) as a warm replan must (see :meth:`replan`)."""
         return self._plan(req, refine=False, explain=False, previous=previous)
 
-    def _plan(self, req: PlanRequest, refine: bool, explain: bool, previous: Plan | None = None) -> Plan:
+    def _plan(
+        self, req: PlanRequest, refine: bool, explain: bool, previous: Plan | None = None, from_rest: bool = False
+    ) -> Plan:
         """A cold plan with the mission's uncertainty margin; where none exists with it, one without.
 
         The margin asks the node to clear the threshold k σ farther away; when that cannot be flown
@@ -642,16 +648,16 @@ class CfcScaPlanner:
         k = self.mission.planner.uncertainty_sigmas
         if k <= 0.0 or not _uncertain(req):
             self._sigmas = k
-            return self._plan_at(req, refine, explain=explain, previous=previous)
+            return self._plan_at(req, refine, explain=explain, previous=previous, from_rest=from_rest)
         t_start = time.perf_counter()
         self._sigmas = k
-        robust = self._plan_at(req, refine, explain=False, previous=previous)
+        robust = self._plan_at(req, refine, explain=False, previous=previous, from_rest=from_rest)
         if robust.usable and robust.status is not SolveStatus.IMPROVED:
             return robust
         log.info("%s: no plan with the %.3g σ uncertainty margin (%s); planning without", self.name, k, robust.detail)
         self._sigmas = 0.0
         try:
-            nominal = self._plan_at(req, refine, explain=explain, previous=previous)
+            nominal = self._plan_at(req, refine, explain=explain, previous=previous, from_rest=from_rest)
         finally:
             self._sigmas = k
         if robust.status is SolveStatus.IMPROVED and nominal.status in (SolveStatus.IMPROVED, SolveStatus.FAILED):
@@ -664,9 +670,12 @@ class CfcScaPlanner:
             solve_time_s=time.perf_counter() - t_start,
         )
 
-    def _plan_at(self, req: PlanRequest, refine: bool, explain: bool, previous: Plan | None = None) -> Plan:
+    def _plan_at(
+        self, req: PlanRequest, refine: bool, explain: bool, previous: Plan | None = None, from_rest: bool = False
+    ) -> Plan:
         """The cold plan at the current margin; ``explain``: a failure carries the feasibility evidence;
-        ``previous``: the plan flown on if this one fails (see :meth:`_improved`)."""
+        ``previous``: the plan flown on if this one fails, or with ``from_rest`` (and no ``previous``) a hold at the
+        start (see :meth:`_improved`)."""
         t_start = time.perf_counter()
         self._solved_sizes = set()
         self._tolerance = 0.0 if refine else COLD_REPLAN_TOLERANCE
@@ -692,10 +701,11 @@ class CfcScaPlanner:
             galloped = self._gallop(req, cfg, path.position_m, base, n_hi, n_lo, stats)
             best, best_n, last = self._seeded_search(req, cfg, path.position_m, n_hi, n_lo, refine, stats, galloped)
         if best is None:
-            improved = self._improved(req, previous, stats, t_start, path.position_m, paper_slots, "cold")
+            improved = self._improved(req, previous, stats, t_start, path.position_m, paper_slots, "cold", from_rest)
             if improved is not None:
                 return improved
-            # evidence, when the mission cannot be done
+            # evidence, when the mission cannot be done (a first plan short of data sets off before it: the evidence
+            # costs seconds a node, 7 s for one on a 600 s horizon, and the flight collects what it can meanwhile)
             why = _evidence(req) if explain else []
             detail = "infeasible: " + "; ".join(why) if why else last.reason
             log.warning("%s: no feasible plan (%s)", self.name, detail)
@@ -807,20 +817,41 @@ class CfcScaPlanner:
         return self._result(req, att, SolveStatus.FAILED, t_start, stats, path, k, detail)
 
     def _improved(
-        self, req: PlanRequest, previous: Plan | None, stats: dict, t_start: float, path: np.ndarray, k: int, how: str
+        self,
+        req: PlanRequest,
+        previous: Plan | None,
+        stats: dict,
+        t_start: float,
+        path: np.ndarray,
+        k: int,
+        how: str,
+        from_rest: bool = False,
     ) -> Plan | None:
         """The search's attempt least short of data (``stats["closest"]``, within the limits) as an ``improved``
         plan, when it misses :data:`IMPROVEMENT` less data than ``previous`` flown on from ``req.t0_s`` (what the
-        loop flies when a replan fails), both counted under ``req``'s predictions; else None."""
+        loop flies when a replan fails), both counted under ``req``'s predictions; else None.
+
+        With ``from_rest`` and no ``previous`` (a flight's first plan, ``PlanRequest.accept_short``) the loop holds the
+        vehicle where the request starts until a plan comes: the attempt is measured against that hold over its own
+        duration. The rest of the data is left to the replans, as after a short replan in flight (random-1-0077,
+        -0103, -0141, -0190: four to eight five-node first plans failed in 186-233 s of solving while a node left
+        the geofence for good; each node alone could have been collected before it left)."""
         closest: _Attempt | None = stats.get("closest")
-        if closest is None or previous is None:
+        if closest is None or (previous is None and not from_rest):
             return None
-        before = _shortfall(req, self._counted_bits(req, fallback(previous, req, 0.0, "").trajectory))
+        if previous is None:
+            held = _hold(req.start.position_m, closest.trajectory.t_s)
+            before = _shortfall(req, self._counted_bits(req, held))
+            if before <= 0.0:
+                return None
+            how, than = f"{how}, set off short of data, the rest left to the replans", "holding at the start"
+        else:
+            before = _shortfall(req, self._counted_bits(req, fallback(previous, req, 0.0, "").trajectory))
+            than = "the previous plan"
         if closest.shortfall_bits > (1.0 - IMPROVEMENT) * before:
             return None
         detail = (
-            f"{how}, {closest.reason}: {closest.shortfall_bits / 1e3:.1f} kbit short, "
-            f"the previous plan {before / 1e3:.1f} kbit"
+            f"{how}, {closest.reason}: {closest.shortfall_bits / 1e3:.1f} kbit short, {than} {before / 1e3:.1f} kbit"
         )
         log.info("%s: replan improved (%s)", self.name, detail)
         return self._result(req, closest, SolveStatus.IMPROVED, t_start, stats, path, k, detail)
@@ -864,6 +895,13 @@ def _counted(stats: dict, cfg: ScaConfig, active: int, att: _Attempt) -> _Attemp
     return att
 
 
+def _hold(position_m: np.ndarray, t_s: np.ndarray) -> Trajectory:
+    """At rest at ``position_m`` (3,) ENU m at the times ``t_s`` (K+1,) s: what the loop flies without a plan."""
+    k = t_s.shape[0]
+    still = np.zeros((k, 3))
+    return Trajectory(np.asarray(t_s, float), np.tile(np.asarray(position_m, float), (k, 1)), still, still, still[1:])
+
+
 def _cheap_fallback(intervals: int) -> bool:
     """Whether IPOPT takes over a probe of ``intervals`` that can only improve a plan in hand (see
     :data:`FALLBACK_MAX_INTERVALS`)."""
@@ -894,7 +932,30 @@ def _evidence(req: PlanRequest) -> list[str]:
     if not infeasible_reasons(held, horizon_s):
         log.info("no evidence with the world held as it is now: %s on the prediction alone", "; ".join(why))
         return []
+    # a jammer that moves leaves: evidence it alone makes is for now, not for good (random-1-0146: "n5: the best
+    # achievable rate over the horizon is 536 bps" while the looping jammer j2 passed n5, 107-179 s; on the true
+    # motion n5 cleared r_min before and after)
+    moving = [_moves(m, req.t0_s, horizon_s) for m in req.jammers]
+    if any(moving):
+        away = tuple(Static(AWAY_M) if go else m for m, go in zip(held.jammers, moving, strict=True))
+        if not infeasible_reasons(replace(held, jammers=away), horizon_s):
+            log.info("no evidence without the jammers that move: %s while they are where they are", "; ".join(why))
+            return []
     return why
+
+
+def _moves(model: object, t0_s: float, horizon_s: float) -> bool:
+    """Whether a node's or jammer's motion model moves over ``horizon_s`` from ``t0_s``: its predicted position
+    leaves a metre of where it is now, and (a track) its own 3 σ horizontal uncertainty there too (a static jammer's
+    track has a velocity estimate that is noise)."""
+    t = t0_s + np.linspace(0.0, horizon_s, 31)
+    pos = model.position_m(t)  # type: ignore[attr-defined]
+    gone_m = np.linalg.norm(pos[:, :2] - pos[0, :2], axis=1)
+    if hasattr(model, "covariance_m2"):
+        cov = model.covariance_m2(t)[:, :2, :2]
+        sigma_m = np.sqrt(np.linalg.eigvalsh(cov)[:, -1])
+        return bool(np.any((gone_m > 1.0) & (gone_m > 3.0 * sigma_m)))
+    return bool(np.any(gone_m > 1.0))
 
 
 def _longest(req: PlanRequest, cfg: ScaConfig) -> int:

@@ -31,6 +31,9 @@ class PlanRequest:
     remaining_bits: np.ndarray  # (N,) bit
     #: The time the flight has left before it gives up (s): a cold plan searches no longer horizon
     max_duration_s: float = DEFAULT_MAX_DURATION_S
+    #: The caller flies a plan short of data rather than none (a flight's first plan: the vehicle holds at the start
+    #: until one comes, and its replans go after the rest); else a plan collects every node's data or fails
+    accept_short: bool = False
     channel: Channel = field(init=False)
 
     def __post_init__(self) -> None:
