@@ -24,9 +24,9 @@ from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
-from companion.model.kinematics import Trajectory, rollout
+from companion.model.kinematics import KinematicState, Trajectory, rollout
 from companion.model.mission import Mission
-from companion.model.motion import Static
+from companion.model.motion import MotionModel, Static
 from companion.planning import uncertainty
 from companion.planning.corridor import InitialPath, direct_initial_path, initial_path
 from companion.planning.feasibility import infeasible_reasons
@@ -624,7 +624,7 @@ class CfcScaPlanner:
     def plan(self, req: PlanRequest) -> Plan:
         """A cold plan that collects every node's data, or failed; with ``req.accept_short`` (a flight's first plan)
         the attempt least short of data when it beats holding at the start (``improved``, see :meth:`_improved`)."""
-        return self._plan(req, refine=True, explain=True, from_rest=req.accept_short)
+        return self._plan(req, refine=True, explain=True)
 
     def plan_cold(self, req: PlanRequest, previous: Plan | None = None) -> Plan:
         """A cold replan in flight: the coarse search only (the fine grid takes seconds), not widened past the
@@ -635,9 +635,7 @@ class CfcScaPlanner:
         ``previous`` (the plan the loop flies on) as a warm replan must (see :meth:`replan`)."""
         return self._plan(req, refine=False, explain=False, previous=previous)
 
-    def _plan(
-        self, req: PlanRequest, refine: bool, explain: bool, previous: Plan | None = None, from_rest: bool = False
-    ) -> Plan:
+    def _plan(self, req: PlanRequest, refine: bool, explain: bool, previous: Plan | None = None) -> Plan:
         """A cold plan with the mission's uncertainty margin; where none exists with it, one without.
 
         The margin asks the node to clear the threshold k σ farther away; when that cannot be flown
@@ -648,16 +646,16 @@ class CfcScaPlanner:
         k = self.mission.planner.uncertainty_sigmas
         if k <= 0.0 or not _uncertain(req):
             self._sigmas = k
-            return self._plan_at(req, refine, explain=explain, previous=previous, from_rest=from_rest)
+            return self._plan_at(req, refine, explain=explain, previous=previous)
         t_start = time.perf_counter()
         self._sigmas = k
-        robust = self._plan_at(req, refine, explain=False, previous=previous, from_rest=from_rest)
+        robust = self._plan_at(req, refine, explain=False, previous=previous)
         if robust.usable and robust.status is not SolveStatus.IMPROVED:
             return robust
         log.info("%s: no plan with the %.3g σ uncertainty margin (%s); planning without", self.name, k, robust.detail)
         self._sigmas = 0.0
         try:
-            nominal = self._plan_at(req, refine, explain=explain, previous=previous, from_rest=from_rest)
+            nominal = self._plan_at(req, refine, explain=explain, previous=previous)
         finally:
             self._sigmas = k
         if robust.status is SolveStatus.IMPROVED and nominal.status in (SolveStatus.IMPROVED, SolveStatus.FAILED):
@@ -670,12 +668,10 @@ class CfcScaPlanner:
             solve_time_s=time.perf_counter() - t_start,
         )
 
-    def _plan_at(
-        self, req: PlanRequest, refine: bool, explain: bool, previous: Plan | None = None, from_rest: bool = False
-    ) -> Plan:
+    def _plan_at(self, req: PlanRequest, refine: bool, explain: bool, previous: Plan | None = None) -> Plan:
         """The cold plan at the current margin; ``explain``: a failure carries the feasibility evidence;
-        ``previous``: the plan flown on if this one fails, or with ``from_rest`` (and no ``previous``) a hold at the
-        start (see :meth:`_improved`)."""
+        ``previous``: the plan flown on if this one fails, or with ``req.accept_short`` (and no ``previous``) a hold
+        at the start (see :meth:`_improved`)."""
         t_start = time.perf_counter()
         self._solved_sizes = set()
         self._tolerance = 0.0 if refine else COLD_REPLAN_TOLERANCE
@@ -701,7 +697,7 @@ class CfcScaPlanner:
             galloped = self._gallop(req, cfg, path.position_m, base, n_hi, n_lo, stats)
             best, best_n, last = self._seeded_search(req, cfg, path.position_m, n_hi, n_lo, refine, stats, galloped)
         if best is None:
-            improved = self._improved(req, previous, stats, t_start, path.position_m, paper_slots, "cold", from_rest)
+            improved = self._improved(req, previous, stats, t_start, path.position_m, paper_slots, "cold")
             if improved is not None:
                 return improved
             # evidence, when the mission cannot be done (a first plan short of data sets off before it: the evidence
@@ -817,30 +813,23 @@ class CfcScaPlanner:
         return self._result(req, att, SolveStatus.FAILED, t_start, stats, path, k, detail)
 
     def _improved(
-        self,
-        req: PlanRequest,
-        previous: Plan | None,
-        stats: dict,
-        t_start: float,
-        path: np.ndarray,
-        k: int,
-        how: str,
-        from_rest: bool = False,
+        self, req: PlanRequest, previous: Plan | None, stats: dict, t_start: float, path: np.ndarray, k: int, how: str
     ) -> Plan | None:
         """The search's attempt least short of data (``stats["closest"]``, within the limits) as an ``improved``
         plan, when it misses :data:`IMPROVEMENT` less data than ``previous`` flown on from ``req.t0_s`` (what the
         loop flies when a replan fails), both counted under ``req``'s predictions; else None.
 
-        With ``from_rest`` and no ``previous`` (a flight's first plan, ``PlanRequest.accept_short``) the loop holds the
-        vehicle where the request starts until a plan comes: the attempt is measured against that hold over its own
+        With ``req.accept_short`` and no ``previous`` (a flight's first plan, from rest) the loop holds the vehicle
+        where the request starts until a plan comes: the attempt is measured against that hold over its own
         duration. The rest of the data is left to the replans, as after a short replan in flight (random-1-0077,
         -0103, -0141, -0190: four to eight five-node first plans failed in 186-233 s of solving while a node left
         the geofence for good; each node alone could have been collected before it left)."""
         closest: _Attempt | None = stats.get("closest")
-        if closest is None or (previous is None and not from_rest):
+        if closest is None or (previous is None and not req.accept_short):
             return None
         if previous is None:
-            held = _hold(req.start.position_m, closest.trajectory.t_s)
+            tr = closest.trajectory
+            held = rollout(KinematicState.at_rest(req.start.position_m), np.zeros((tr.slots, 3)), tr.slot_s)
             before = _shortfall(req, self._counted_bits(req, held))
             if before <= 0.0:
                 return None
@@ -895,13 +884,6 @@ def _counted(stats: dict, cfg: ScaConfig, active: int, att: _Attempt) -> _Attemp
     return att
 
 
-def _hold(position_m: np.ndarray, t_s: np.ndarray) -> Trajectory:
-    """At rest at ``position_m`` (3,) ENU m at the times ``t_s`` (K+1,) s: what the loop flies without a plan."""
-    k = t_s.shape[0]
-    still = np.zeros((k, 3))
-    return Trajectory(np.asarray(t_s, float), np.tile(np.asarray(position_m, float), (k, 1)), still, still, still[1:])
-
-
 def _cheap_fallback(intervals: int) -> bool:
     """Whether IPOPT takes over a probe of ``intervals`` that can only improve a plan in hand (see
     :data:`FALLBACK_MAX_INTERVALS`)."""
@@ -944,12 +926,12 @@ def _evidence(req: PlanRequest) -> list[str]:
     return why
 
 
-def _moves(model: object, t0_s: float, horizon_s: float) -> bool:
+def _moves(model: MotionModel, t0_s: float, horizon_s: float) -> bool:
     """Whether a node's or jammer's motion model moves over ``horizon_s`` from ``t0_s``: its predicted position
     leaves a metre of where it is now, and (a track) its own 3 σ horizontal uncertainty there too (a static jammer's
     track has a velocity estimate that is noise)."""
     t = t0_s + np.linspace(0.0, horizon_s, 31)
-    pos = model.position_m(t)  # type: ignore[attr-defined]
+    pos = model.position_m(t)
     gone_m = np.linalg.norm(pos[:, :2] - pos[0, :2], axis=1)
     if hasattr(model, "covariance_m2"):
         cov = model.covariance_m2(t)[:, :2, :2]
