@@ -14,7 +14,7 @@ from companion.planning.plan import Plan
 from companion.planning.planners import Planner
 from companion.planning.scene import PlanRequest
 from sim.evaluation.evaluate import TIMING_FIELDS, fly
-from sim.evaluation.report import evaluate, figures, results_json, table
+from sim.evaluation.report import evaluate, figures, results_json, simulated_s, table
 
 pytestmark = pytest.mark.slow
 
@@ -99,5 +99,6 @@ def test_a_flight_that_never_got_a_first_plan_is_reported_and_drawn(tmp_path: Pa
     assert s["exit"] == "timeout" and not s["completed"] and s["mission_time_s"] is None
     assert s["planner_errors"] >= 1 and len(stuck.series["t"]) == 0
     assert "timeout" in table([stuck])
+    assert simulated_s([stuck]) == s["virtual_time_s"] >= 5.0  # eval's "× real time" counts it
     paths = figures(mission, [stuck], tmp_path)
     assert len(paths) == 6 and all(p.stat().st_size > 0 for p in paths)

@@ -243,15 +243,21 @@ def run(
     wall = time.perf_counter() - t0
     (out / "results.json").write_text(json.dumps(results_json(mission, runs), indent=1) + "\n")
     figs = figures(mission, runs, out)
-    flown = sum(r.summary.get("mission_time_s") or 0.0 for r in runs)
+    flown = simulated_s(runs)
     if docs is not None:
         write_docs(mission, runs, figs, docs, command)
     print(table(runs))
     print(
-        f"\n{len(runs)} runs in {wall:.1f} s of wall time for {flown:.1f} s of flight "
+        f"\n{len(runs)} runs in {wall:.1f} s of wall time for {flown:.1f} s of simulated flight "
         f"({flown / wall:.1f}× real time); wrote {out / 'results.json'} and {len(figs)} figures"
     )
     return 0 if all(r.summary["completed"] for r in runs) else 1
+
+
+def simulated_s(runs: list[Run]) -> float:
+    """The virtual time the runs flew (s): the climb included, and the flights that did not complete (their
+    mission time is None, which counted them as 0 s)."""
+    return sum(float(r.summary["virtual_time_s"]) for r in runs)
 
 
 def _paper_time(planner: str, power: float) -> float | None:
