@@ -96,6 +96,15 @@ def test_the_generator_is_deterministic_and_every_mission_validates(tmp_path: Pa
     assert montecarlo.draw(5, 0) != montecarlo.draw(6, 0)
 
 
+def test_the_random_slice_in_missions_is_what_the_generator_draws() -> None:
+    """missions/random/ (the perception sweep's slice of random missions) holds the first ten missions of
+    ``corridor campaign random --seed 1``, byte for byte as the campaign writes them."""
+    files = sorted((MISSIONS / "random").glob("*.toml"))
+    assert [f.name for f in files] == [f"random-1-{k:04d}.toml" for k in range(10)]
+    for k, f in enumerate(files):
+        assert f.read_text(encoding="utf-8") == dumps(montecarlo.draw(1, k)), f.name
+
+
 def test_the_screen_labels_infeasible_missions_and_passes_the_reference() -> None:
     assert screen(Mission.from_file(MISSIONS / "reference.toml"), 300.0) is True
     jammed = screen(Mission.from_file(MISSIONS / "hard-jammed-node.toml"), 300.0)
@@ -282,6 +291,43 @@ def test_the_tracker_comparison_is_computed_from_paired_rows() -> None:
     assert "Over the 2 pairs that both completed, `k = 2` flew 10.0% longer on average than `k = 0`" in text
     assert "| m | imm | 2 | 20 | 0.5 | 3/3, 50.0 s | 2/2, 60.5 s |" in text
     assert "| m | constant_velocity |" not in text  # flown at one margin only
+
+
+def test_the_goal_cell_states_its_spread_and_whether_its_interval_shows_the_goal(tmp_path: Path) -> None:
+    """Four seeds, clean and at the goal's cell: penalties +0 %, +5 %, +20 % and +100 % (mean +31.25 %, median
+    +12.5 %, two over +10 %, the worst seed 4); 4 of 4 completed is 100 % with a Wilson interval down to 51 %."""
+    from sim.campaigns import perception
+
+    def row(seed: int, sigma: float, dropout: float, t: float) -> dict:
+        return {
+            "source": "m",
+            "mission_file": f"missions/m-s{sigma:g}-d{dropout:g}.toml",
+            "rate_hz": 2.0,
+            "sigma_m": sigma,
+            "dropout": dropout,
+            "prediction": "constant_velocity",
+            "seed": seed,
+            "completed": True,
+            "mission_time_s": t,
+        }
+
+    rows = [
+        row(k, sigma, dropout, 100.0) for k in range(1, 5) for sigma, dropout in ((2.0, 0.0), (2.0, 0.5), (20.0, 0.0))
+    ]
+    rows += [row(k, 20.0, 0.5, t) for k, t in zip(range(1, 5), (100.0, 105.0, 120.0, 200.0), strict=True)]
+    agg = perception.aggregate({"runs": rows})
+    (goal,) = [c for c in agg["cells"] if (c["sigma_m"], c["dropout"]) == (20.0, 0.5)]
+    assert goal["time_penalty_mean"] == pytest.approx(0.3125) and goal["time_penalty_median"] == pytest.approx(0.125)
+    assert goal["over_penalty_goal"] == 2 and goal["worst"]["seed"] == 4
+    assert goal["worst"]["penalty"] == pytest.approx(1.0)
+    md = tmp_path / "p.md"
+    camp = {"kind": "perception", "sources": ["missions/m.toml"], "planner": "cfc-sca-fast", "seeds": 4}
+    perception.write_docs({"runs": rows, "campaign": camp, "latency": "measured"}, agg, md, "corridor …")
+    text = md.read_text()
+    assert "4 of 4 flights completed (100%, Wilson 95 % 51.0%–100.0%; goal ≥ 99 %: met; the interval" in text
+    assert "so these 4 flights do not show the goal" in text
+    assert "mean time penalty +31.2% (goal ≤ +10 %: **not met**); median +12.5%, 2 of 4 completed" in text
+    assert "the worst +100.0% (`missions/m-s20-d0.5.toml` seed 4)" in text
 
 
 @pytest.mark.slow

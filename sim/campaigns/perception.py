@@ -171,6 +171,11 @@ def run(
     return results
 
 
+#: The perception goal (issue 11): at σ = 20 m and 50 % dropout, success ≥ 99 % and a time penalty ≤ 10 %.
+SUCCESS_GOAL = 0.99
+PENALTY_GOAL = 0.10
+
+
 def aggregate(results: dict[str, Any]) -> dict[str, Any]:
     """Per (prediction, margin, rate, σ, dropout) cell: flights, completed, success (Wilson 95 %), mean mission
     time, mean time penalty against the cleanest cell of the same source mission, rate, prediction, margin and
@@ -195,7 +200,12 @@ def aggregate(results: dict[str, Any]) -> dict[str, Any]:
     out = []
     for (prediction, margin, rate, sigma, dropout), rs in sorted(cells.items()):
         done = [r for r in rs if r.get("completed")]
-        penalties = [r["mission_time_s"] / base[same(r)] - 1.0 for r in done if same(r) in base]
+        scored = [r for r in done if same(r) in base]
+        penalties = [r["mission_time_s"] / base[same(r)] - 1.0 for r in scored]
+        worst = None
+        if penalties:
+            k = int(np.argmax(penalties))
+            worst = {"mission_file": scored[k]["mission_file"], "seed": scored[k]["seed"], "penalty": penalties[k]}
         lo, hi = wilson(len(done), len(rs))
         out.append(
             {
@@ -211,6 +221,9 @@ def aggregate(results: dict[str, Any]) -> dict[str, Any]:
                 "mission_time_mean_s": float(np.mean([r["mission_time_s"] for r in done])) if done else None,
                 "time_penalty_mean": float(np.mean(penalties)) if penalties else None,
                 "time_penalty_max": float(np.max(penalties)) if penalties else None,
+                "time_penalty_median": float(np.median(penalties)) if penalties else None,
+                "over_penalty_goal": sum(1 for p in penalties if p > PENALTY_GOAL),
+                "worst": worst,
                 "incursions": sum(1 for r in rs if r.get("incursion")),
                 "limit_violations": sum(1 for r in rs if r.get("limit_violations")),
                 "failures": [
@@ -307,13 +320,29 @@ def write_docs(results: dict[str, Any], aggregated: dict[str, Any], md_path: Pat
         lines.append("This sweep has no σ = 20 m, 50 % dropout cell.")
     for c in goal:
         pen = c["time_penalty_mean"]
-        ok_s, ok_p = c["success_rate"] >= 0.99, pen is not None and pen <= 0.10
+        ok_s, ok_p = c["success_rate"] >= SUCCESS_GOAL, pen is not None and pen <= PENALTY_GOAL
+        lo, hi = c["success_ci95"]
         lines.append(
             f"- reports at {c['rate_hz']:g} Hz{_setting(c)}: "
             f"{c['completed']} of {c['flights']} flights completed "
-            f"({c['success_rate']:.0%}; goal ≥ 99 %: {'met' if ok_s else '**not met**'}); mean time penalty "
+            f"({c['success_rate']:.0%}, Wilson 95 % {lo:.1%}–{hi:.1%}; goal ≥ 99 %: "
+            f"{'met' if ok_s else '**not met**'}"
+            + (
+                f"; the interval reaches below 99 %, so these {c['flights']} flights do not show the goal"
+                if ok_s and lo < SUCCESS_GOAL
+                else ""
+            )
+            + "); mean time penalty "
             + (f"{pen:+.1%}" if pen is not None else "not measurable")
-            + f" (goal ≤ +10 %: {'met' if ok_p else '**not met**'})."
+            + f" (goal ≤ +10 %: {'met' if ok_p else '**not met**'})"
+            + (
+                f"; median {c['time_penalty_median']:+.1%}, {c['over_penalty_goal']} of "
+                f"{c['completed']} completed flights over +10 %, the worst {c['worst']['penalty']:+.1%} "
+                f"(`{c['worst']['mission_file']}` seed {c['worst']['seed']})"
+                if c.get("worst")
+                else ""
+            )
+            + "."
         )
     lines += _comparison(results["runs"], "prediction", "Prediction", "tracker (`[planner] prediction`)")
     lines += _comparison(
