@@ -58,6 +58,11 @@ BAD = [
     ("end above band", ("end_m = [1000.0, 200.0, 60.0]", "end_m = [1000.0, 200.0, 260.0]"), "uav.end_m"),
     ("not a vector", ("start_m = [0.0, 0.0, 60.0]", "start_m = [0.0, 60.0]"), "uav.start_m"),
     ("unknown field", ("min_rate_bps = 2400.0", "min_rate_bps = 2400.0\nmin_rate_kbps = 2.4"), "radio.min_rate_kbps"),
+    (
+        "unknown visiting order",
+        ("safe_distance_m = 10.0", 'safe_distance_m = 10.0\nvisiting_order = "fastest"'),
+        "planner.visiting_order",
+    ),
 ]
 
 

@@ -12,7 +12,8 @@ import pytest
 from checks import expected_data_bits, expected_rate_bps, violations
 from conftest import MISSIONS, mission_dict
 
-from companion.model.mission import Mission
+from companion.model.mission import Mission, VisitingOrder
+from companion.planning.corridor import build_legs, visit_order
 from companion.planning.kinematic import kinematic_limit
 from companion.planning.planners import (
     COLD_REPLAN_TOLERANCE,
@@ -571,3 +572,77 @@ def test_a_first_plan_sets_off_short_of_data_when_no_plan_collects_it_all(refere
     held = {"t_s": t_s.tolist(), "position_m": np.tile(start_m, (t_s.size, 1)).tolist(), "slot_s": out["slot_s"]}
     assert got > expected_data_bits(data, held)["n1"]
     assert np.linalg.norm(np.asarray(out["position_m"])[-1] - np.asarray(reference.uav.end_m)) < 1.0
+
+
+def fleeing_mission() -> dict:
+    """``slow`` (400, 0) owes 1 Mbit at 2 mW; ``fleeing`` (700, 150) owes 100 kbit and drives north at 3 m/s,
+    out of the geofence at 50 s and past a jammer parked beyond it at (700, 330) at 60 s."""
+    return {
+        "name": "fleeing-node",
+        "uav": {
+            "start_m": [0.0, 0.0, 60.0],
+            "end_m": [1000.0, 0.0, 60.0],
+            "max_speed_m_s": 25.0,
+            "max_accel_m_s2": 5.0,
+            "min_alt_m": 10.0,
+            "max_alt_m": 200.0,
+            "geofence_m": [[-100.0, -300.0], [1100.0, 300.0]],
+        },
+        "radio": {
+            "bandwidth_hz": 10e3,
+            "noise_psd_dbm_hz": -169.0,
+            "carrier_hz": 2e9,
+            "path_loss_exponent": 2.0,
+            "rician_k_db": 10.0,
+            "min_rate_bps": 2400.0,
+        },
+        "planner": {"slot_s": 0.1, "replan_period_s": 1.0, "safe_distance_m": 10.0, "visiting_order": "timed"},
+        "nodes": [
+            {"id": "slow", "position_m": [400.0, 0.0, 0.0], "power_mw": 2.0, "data_bits": 1e6},
+            {
+                "id": "fleeing",
+                "position_m": [700.0, 150.0, 0.0],
+                "power_mw": 100.0,
+                "data_bits": 100e3,
+                "motion": {"kind": "constant_velocity", "velocity_m_s": [0.0, 3.0, 0.0]},
+            },
+        ],
+        "jammers": [{"id": "j", "position_m": [700.0, 330.0, 0.0], "power_mw": 1000.0}],
+    }
+
+
+@pytest.mark.slow
+def test_the_timed_visiting_order_takes_a_node_before_it_drives_out_of_reach() -> None:
+    """With ``[planner] visiting_order = "shortest"`` (the default) the tour takes ``slow`` first and comes for
+    ``fleeing`` after slow's data (minutes at its rate), when no point of the geofence hears fleeing any more
+    (checks.py's own rate, at every altitude): no plan along that tour collects it. The timed order (``"timed"``)
+    takes fleeing first, and its plan is within every limit and collects every node's data by the independent
+    checks."""
+    data = fleeing_mission()
+    mission = Mission.from_dict(data)
+    (x0, y0), (x1, y1) = mission.uav.geofence_m
+    grid = np.stack(np.meshgrid(np.linspace(x0, x1, 61), np.linspace(y0, y1, 31), [10.0, 60.0, 200.0]), -1)
+    grid = grid.reshape(-1, 3)
+    for t_s in (0.0, 30.0):
+        assert expected_rate_bps(data, 1, grid, np.full(len(grid), t_s)).max() > 2400.0
+    for t_s in (90.0, 150.0):
+        assert expected_rate_bps(data, 1, grid, np.full(len(grid), t_s)).max() < 2400.0  # out of reach for good
+    req = PlanRequest.initial(mission, oracle=True)
+    start, end = np.asarray(mission.uav.start_m), np.asarray(mission.uav.end_m)
+    assert visit_order(start, req.node_positions_m(np.array([0.0]))[0], end) == (0, 1)
+    assert build_legs(req)[1] == (1, 0)
+
+    plan = make_planner("cfc-sca-fast", mission).plan(req)
+    assert plan.usable, plan.detail
+    out = plan.to_json(mission)
+    assert violations(data, out) == []
+    got = expected_data_bits(data, out)
+    assert got["fleeing"] >= 100e3 and got["slow"] >= 1e6, got
+
+    assert mission.planner.visiting_order is VisitingOrder.TIMED
+    assert Mission.from_file(REFERENCE).planner.visiting_order is VisitingOrder.SHORTEST  # the default
+    shortest = Mission.from_dict({**data, "planner": {**data["planner"], "visiting_order": "shortest"}})
+    blind_req = replace(req, mission=shortest)
+    assert build_legs(blind_req)[1] == (0, 1)
+    blind = make_planner("cfc-sca-fast", shortest).plan(blind_req)
+    assert not blind.usable and "fleeing" in blind.detail, blind.detail

@@ -62,6 +62,13 @@ class Prediction(enum.Enum):
     IMM = "imm"  # a bank of constant-velocity, manoeuvring and stationary hypotheses
 
 
+class VisitingOrder(enum.Enum):
+    """How the initial path orders the nodes (:func:`companion.planning.corridor.tour`)."""
+
+    SHORTEST = "shortest"  # the shortest tour through the nodes to the end (the paper's)
+    TIMED = "timed"  # the shortest tour unless its rough timeline comes too late for a node another order reaches
+
+
 class LinkLoss(enum.Enum):
     """What the autopilot does when the companion's setpoints stop (a lost link, a dead companion)."""
 
@@ -127,6 +134,7 @@ class PlannerConfig:
     safe_distance_m: float = 10.0
     uncertainty_sigmas: float = 0.0  # k: the plan's rate threshold holds with nodes/jammers k σ off (0: off)
     prediction: Prediction = Prediction.CONSTANT_VELOCITY
+    visiting_order: VisitingOrder = VisitingOrder.SHORTEST
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.uncertainty_sigmas) and 0.0 <= self.uncertainty_sigmas <= 5.0):
@@ -418,18 +426,26 @@ def _parse_mission(r: _Reader) -> Mission:
     p = r.table("planner", optional=True)
     planner = PlannerConfig()
     if p is not None:
-        p.reject_unknown({"slot_s", "replan_period_s", "safe_distance_m", "uncertainty_sigmas", "prediction"})
+        p.reject_unknown(
+            {"slot_s", "replan_period_s", "safe_distance_m", "uncertainty_sigmas", "prediction", "visiting_order"}
+        )
         kind = p.string("prediction", Prediction.CONSTANT_VELOCITY.value)
         try:
             prediction = Prediction(kind)
         except ValueError:
             p.fail(f"expected one of {', '.join(k.value for k in Prediction)}, not {kind!r}", "prediction")
+        how = p.string("visiting_order", VisitingOrder.SHORTEST.value)
+        try:
+            visiting_order = VisitingOrder(how)
+        except ValueError:
+            p.fail(f"expected one of {', '.join(k.value for k in VisitingOrder)}, not {how!r}", "visiting_order")
         planner = PlannerConfig(
             slot_s=p.number("slot_s", 0.1, lo=0.0, strict_lo=True, hi=10.0),
             replan_period_s=p.number("replan_period_s", 1.0, lo=0.0, strict_lo=True),
             safe_distance_m=p.number("safe_distance_m", 10.0, lo=0.0),
             uncertainty_sigmas=p.number("uncertainty_sigmas", 0.0, lo=0.0, hi=5.0),
             prediction=prediction,
+            visiting_order=visiting_order,
         )
     s = r.table("sensing", optional=True)
     sensing = Sensing()

@@ -17,7 +17,7 @@ import numpy as np
 
 from companion.model import radio
 from companion.model.mission import Obstacle
-from companion.planning.corridor import InitialPath, Leg, LegKind, densify, transit_slots, visit_order
+from companion.planning.corridor import InitialPath, Leg, LegKind, densify, tour, transit_slots
 from companion.planning.scene import PlanRequest
 
 GRID_M = 10.0
@@ -105,7 +105,7 @@ def astar_initial_path(req: PlanRequest) -> InitialPath:
     end = np.asarray(u.end_m, dtype=float)
     pending = [i for i in range(len(m.nodes)) if req.remaining_bits[i] > 0]
     nodes_now = req.node_positions_m(np.array([req.t0_s]))[0]
-    order = tuple(pending[i] for i in visit_order(here, nodes_now[pending], end)) if pending else ()
+    order = tour(req, pending, here, req.t0_s, nodes_now)
     waypoints = [here] + [nodes_now[i] for i in order] + [end]
     poly = [here]
     for a, b in itertools.pairwise(waypoints):

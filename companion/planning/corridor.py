@@ -21,6 +21,7 @@ import numpy as np
 
 from companion.model import radio
 from companion.model.kinematics import rest_to_rest_time_s, trapezoid_distance_m
+from companion.model.mission import VisitingOrder
 from companion.planning.scene import PlanRequest
 
 
@@ -123,6 +124,104 @@ def visit_order(start_m: np.ndarray, targets_m: np.ndarray, end_m: np.ndarray) -
     return tuple(order)
 
 
+#: The rate a node must keep on the visiting timeline, as a multiple of the threshold, to count as reached in time:
+#: the timeline's collection lasts the node's data at the rate on arrival, a rough estimate
+REACH_MARGIN = 1.25
+#: The most pending nodes whose visiting orders are searched against the timeline (beyond, the shortest tour stands)
+TIMED_ORDER_MAX_NODES = 6
+
+
+@dataclass(frozen=True)
+class Timeline:
+    """A visiting order flown on a rough timeline: straight rest-to-rest hops, collection at the arrival rate.
+
+    ``late`` counts the nodes whose rate above them (inside the geofence) does not clear REACH_MARGIN times the
+    threshold on arrival or when their data is in; ``end_s`` is the mission time the last collection ends.
+    """
+
+    order: tuple[int, ...]
+    late: int
+    end_s: float
+
+
+def _fenced(req: PlanRequest, node: int, t_s: float, z_m: float) -> np.ndarray:
+    """The point (3,) m ENU at z_m above the node's predicted position at t, clamped into the geofence."""
+    (x0, y0), (x1, y1) = req.mission.uav.geofence_m
+    p = req.nodes[node].position_m(np.array([t_s]))[0]
+    return np.array([min(max(p[0], x0), x1), min(max(p[1], y0), y1), z_m])
+
+
+def _hop(req: PlanRequest, node: int, here_m: np.ndarray, t_s: float, z_m: float) -> tuple[bool, np.ndarray, float]:
+    """Fly from here at t to above the node and collect its data: (in time, where it ends, when it ends)."""
+    u = req.mission.uav
+    t_arr = t_s
+    for _ in range(3):
+        w = _fenced(req, node, t_arr, z_m)
+        t_arr = t_s + rest_to_rest_time_s(float(np.linalg.norm(w - here_m)), u.max_speed_m_s, u.max_accel_m_s2)
+    need_bps = REACH_MARGIN * req.channel.min_rate_bps
+    rate = float(corridor_rate_bps(req, node, w, t_arr)[0])
+    t_done = t_arr + req.remaining_bits[node] / max(rate, req.channel.min_rate_bps)
+    w_done = _fenced(req, node, t_done, z_m)
+    ok = rate >= need_bps and float(corridor_rate_bps(req, node, w_done, t_done)[0]) >= need_bps
+    return ok, w_done, t_done
+
+
+def timeline(req: PlanRequest, order: tuple[int, ...], here_m: np.ndarray, t_s: float) -> Timeline:
+    """The rough timeline of visiting nodes in order from here_m (3,) m ENU at mission time t_s."""
+    z_c = collection_altitude_m(req)
+    late = 0
+    for n in order:
+        ok, here_m, t_s = _hop(req, n, here_m, t_s, z_c)
+        late += not ok
+    return Timeline(order, late, t_s)
+
+
+def timed_order(req: PlanRequest, shortest: tuple[int, ...], here_m: np.ndarray, t_s: float) -> tuple[int, ...]:
+    """The shortest tour, unless it comes too late for a node that another order reaches in time.
+
+    The shortest tour is blind to time: a node that drives out of reach (out of the geofence, or into a
+    jammer's range) is visited where it falls in the tour. When the shortest tour's timeline is late for a
+    node, the orders of up to TIMED_ORDER_MAX_NODES nodes are searched (depth first, pruned on the best so
+    far) for the fewest late nodes and, among those, the earliest end.
+    """
+    first = timeline(req, shortest, here_m, t_s)
+    if first.late == 0 or len(shortest) > TIMED_ORDER_MAX_NODES:
+        return shortest
+    z_c = collection_altitude_m(req)
+    best = first
+
+    def search(prefix: tuple[int, ...], left: frozenset[int], here: np.ndarray, t: float, late: int) -> None:
+        nonlocal best
+        if late > best.late or (late == best.late and t >= best.end_s):
+            return
+        if not left:
+            best = Timeline(prefix, late, t)
+            return
+        for n in sorted(left):
+            ok, w, t_done = _hop(req, n, here, t, z_c)
+            search((*prefix, n), left - {n}, w, t_done, late + (not ok))
+
+    search((), frozenset(shortest), here_m, t_s, 0)
+    return best.order
+
+
+def tour(
+    req: PlanRequest, pending: list[int], here_m: np.ndarray, t_s: float, targets_m: np.ndarray
+) -> tuple[int, ...]:
+    """The visiting order of the pending nodes from here_m (3,) m ENU at mission time t_s.
+
+    The shortest tour through targets_m (N, 3) m ENU (the nodes where the caller expects to meet them) to the
+    end; with ``[planner] visiting_order = "timed"``, unless it comes too late for a node (:func:`timed_order`).
+    """
+    if not pending:
+        return ()
+    sub = visit_order(here_m, targets_m[pending], np.asarray(req.mission.uav.end_m, dtype=float))
+    shortest = tuple(pending[i] for i in sub)
+    if req.mission.planner.visiting_order is VisitingOrder.SHORTEST:
+        return shortest
+    return timed_order(req, shortest, here_m, t_s)
+
+
 def transit_slots(length_m: float, req: PlanRequest) -> int:
     u, dt = req.mission.uav, req.mission.planner.slot_s
     return max(1, math.ceil(rest_to_rest_time_s(length_m, u.max_speed_m_s, u.max_accel_m_s2) / dt - 1e-9))
@@ -145,8 +244,7 @@ def build_legs(req: PlanRequest) -> tuple[list[Leg], tuple[int, ...]]:
         ]
     )
     guess = np.array([req.node_positions_m(np.array([t_guess[n]]))[0, n] for n in range(len(mission.nodes))])
-    sub = visit_order(here, guess[pending], end) if pending else ()
-    order = tuple(pending[i] for i in sub)
+    order = tour(req, pending, here, req.t0_s, guess)
     legs: list[Leg] = []
     t_here = req.t0_s
     for k, n in enumerate(order):

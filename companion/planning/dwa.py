@@ -34,7 +34,7 @@ import numpy as np
 from companion.model import radio
 from companion.model.kinematics import KinematicState, rollout, transition
 from companion.model.mission import Mission, Obstacle
-from companion.planning.corridor import collection_altitude_m, visit_order
+from companion.planning.corridor import collection_altitude_m, tour
 from companion.planning.obstacles import clearance_xyz_m
 from companion.planning.plan import Plan, expected_bits, remaining_lower_bound_s
 from companion.planning.sca import SolveStatus
@@ -165,7 +165,7 @@ class DwaPlanner:
         ch = req.channel
         pending = [i for i in range(len(m.nodes)) if remaining[i] > 0]
         now_nodes = req.node_positions_m(np.array([t]))[0]
-        order = [pending[i] for i in visit_order(state.position_m, now_nodes[pending], end)] if pending else []
+        order = list(tour(req, pending, state.position_m, t, now_nodes))
         status, detail = SolveStatus.FEASIBLE, ""
         (x0, y0), (x1, y1) = u.geofence_m
         while True:
