@@ -13,9 +13,12 @@ import math
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn, TypeVar
 
 import numpy as np
+
+#: An enum of a mission field (:meth:`_Reader.choice`).
+E = TypeVar("E", bound=enum.Enum)
 
 
 class MissionError(ValueError):
@@ -247,7 +250,7 @@ class _Reader:
         if not isinstance(data, dict):
             self.fail("expected a table")
 
-    def fail(self, what: str, key: str | None = None) -> None:
+    def fail(self, what: str, key: str | None = None) -> NoReturn:
         name = self._name(key) if key is not None else (self.path or "mission")
         raise MissionError(f"{self.source}: {name}: {what}")
 
@@ -282,6 +285,14 @@ class _Reader:
         if not isinstance(value, str) or not value:
             self.fail("expected a non-empty string", key)
         return value
+
+    def choice(self, key: str, kind: type[E], default: E) -> E:
+        """The member of the enum ``kind`` named by the string at ``key`` (``default`` when absent)."""
+        name = self.string(key, default.value)
+        try:
+            return kind(name)
+        except ValueError:
+            self.fail(f"expected one of {', '.join(k.value for k in kind)}, not {name!r}", key)
 
     def integer(self, key: str, default: Any = ...) -> int:
         value = self.raw(key, default)
@@ -368,16 +379,8 @@ def _parse_mission(r: _Reader) -> Mission:
     autopilot = AutopilotConfig()
     if ap is not None:
         ap.reject_unknown({"limits", "link_loss", "link_loss_timeout_s"})
-        name = ap.string("limits", LimitPolicy.SET.value)
-        try:
-            policy = LimitPolicy(name)
-        except ValueError:
-            ap.fail(f"expected one of {', '.join(p.value for p in LimitPolicy)}, not {name!r}", "limits")
-        action = ap.string("link_loss", LinkLoss.HOLD.value)
-        try:
-            link_loss = LinkLoss(action)
-        except ValueError:
-            ap.fail(f"expected one of {', '.join(a.value for a in LinkLoss)}, not {action!r}", "link_loss")
+        policy = ap.choice("limits", LimitPolicy, LimitPolicy.SET)
+        link_loss = ap.choice("link_loss", LinkLoss, LinkLoss.HOLD)
         timeout_s = ap.number("link_loss_timeout_s", 60.0, lo=1.0, hi=3600.0)
         autopilot = AutopilotConfig(policy, link_loss, timeout_s)
     o = r.table("origin", optional=True)
@@ -429,16 +432,8 @@ def _parse_mission(r: _Reader) -> Mission:
         p.reject_unknown(
             {"slot_s", "replan_period_s", "safe_distance_m", "uncertainty_sigmas", "prediction", "visiting_order"}
         )
-        kind = p.string("prediction", Prediction.CONSTANT_VELOCITY.value)
-        try:
-            prediction = Prediction(kind)
-        except ValueError:
-            p.fail(f"expected one of {', '.join(k.value for k in Prediction)}, not {kind!r}", "prediction")
-        how = p.string("visiting_order", VisitingOrder.SHORTEST.value)
-        try:
-            visiting_order = VisitingOrder(how)
-        except ValueError:
-            p.fail(f"expected one of {', '.join(k.value for k in VisitingOrder)}, not {how!r}", "visiting_order")
+        prediction = p.choice("prediction", Prediction, Prediction.CONSTANT_VELOCITY)
+        visiting_order = p.choice("visiting_order", VisitingOrder, VisitingOrder.SHORTEST)
         planner = PlannerConfig(
             slot_s=p.number("slot_s", 0.1, lo=0.0, strict_lo=True, hi=10.0),
             replan_period_s=p.number("replan_period_s", 1.0, lo=0.0, strict_lo=True),

@@ -144,24 +144,36 @@ class Timeline:
     end_s: float
 
 
-def _fenced(req: PlanRequest, node: int, t_s: float, z_m: float) -> np.ndarray:
-    """The point (3,) m ENU at z_m above the node's predicted position at t, clamped into the geofence."""
-    (x0, y0), (x1, y1) = req.mission.uav.geofence_m
-    p = req.nodes[node].position_m(np.array([t_s]))[0]
-    return np.array([min(max(p[0], x0), x1), min(max(p[1], y0), y1), z_m])
+def _above(req: PlanRequest, node: int, t_s: float, z_m: float, fenced: bool = False) -> np.ndarray:
+    """The point (3,) m ENU at z_m above the node's predicted position at t (``fenced``: clamped into the geofence)."""
+    p = req.node_positions_m(np.array([t_s]))[0, node].copy()  # every node: a random walk extends as it is asked
+    if fenced:
+        (x0, y0), (x1, y1) = req.mission.uav.geofence_m
+        p[0], p[1] = min(max(p[0], x0), x1), min(max(p[1], y0), y1)
+    p[2] = z_m
+    return p
+
+
+def meet(
+    req: PlanRequest, node: int, here_m: np.ndarray, t_s: float, z_m: float, fenced: bool = False
+) -> tuple[np.ndarray, float]:
+    """Where (3,) m ENU, at z_m above the moving node, and when (s) a rest-to-rest hop from here_m at t_s meets it:
+    three fixed-point rounds of "fly to where the node will be when the hop ends"."""
+    u = req.mission.uav
+    t_arr = t_s
+    for _ in range(3):
+        w = _above(req, node, t_arr, z_m, fenced)
+        t_arr = t_s + rest_to_rest_time_s(float(np.linalg.norm(w - here_m)), u.max_speed_m_s, u.max_accel_m_s2)
+    return w, t_arr
 
 
 def _hop(req: PlanRequest, node: int, here_m: np.ndarray, t_s: float, z_m: float) -> tuple[bool, np.ndarray, float]:
     """Fly from here at t to above the node and collect its data: (in time, where it ends, when it ends)."""
-    u = req.mission.uav
-    t_arr = t_s
-    for _ in range(3):
-        w = _fenced(req, node, t_arr, z_m)
-        t_arr = t_s + rest_to_rest_time_s(float(np.linalg.norm(w - here_m)), u.max_speed_m_s, u.max_accel_m_s2)
+    w, t_arr = meet(req, node, here_m, t_s, z_m, fenced=True)
     need_bps = REACH_MARGIN * req.channel.min_rate_bps
     rate = float(corridor_rate_bps(req, node, w, t_arr)[0])
     t_done = t_arr + req.remaining_bits[node] / max(rate, req.channel.min_rate_bps)
-    w_done = _fenced(req, node, t_done, z_m)
+    w_done = _above(req, node, t_done, z_m, fenced=True)
     ok = rate >= need_bps and float(corridor_rate_bps(req, node, w_done, t_done)[0]) >= need_bps
     return ok, w_done, t_done
 
@@ -248,12 +260,7 @@ def build_legs(req: PlanRequest) -> tuple[list[Leg], tuple[int, ...]]:
     legs: list[Leg] = []
     t_here = req.t0_s
     for k, n in enumerate(order):
-        # w3: above the node where it is predicted to be when the UAV arrives
-        t_arr = t_here
-        for _ in range(3):
-            w3 = req.node_positions_m(np.array([t_arr]))[0, n].copy()
-            w3[2] = z_c
-            t_arr = t_here + rest_to_rest_time_s(float(np.linalg.norm(w3 - here)), u.max_speed_m_s, u.max_accel_m_s2)
+        w3, t_arr = meet(req, n, here, t_here, z_c)  # above the node where it is predicted when the UAV arrives
         nxt = guess[order[k + 1]].copy() if k + 1 < len(order) else end
         if k + 1 < len(order):
             nxt[2] = z_c
@@ -293,11 +300,7 @@ def direct_legs(req: PlanRequest) -> tuple[list[Leg], tuple[int, ...]]:
     legs: list[Leg] = []
     t_here = req.t0_s
     for n in order:
-        t_arr = t_here
-        for _ in range(3):
-            w = req.node_positions_m(np.array([t_arr]))[0, n].copy()
-            w[2] = u.min_alt_m + 1.0
-            t_arr = t_here + rest_to_rest_time_s(float(np.linalg.norm(w - here)), u.max_speed_m_s, u.max_accel_m_s2)
+        w, t_arr = meet(req, n, here, t_here, u.min_alt_m + 1.0)
         rate = float(corridor_rate_bps(req, n, w, t_arr)[0])
         rate = rate if rate >= req.channel.min_rate_bps else req.channel.min_rate_bps
         k_dwell = max(1, math.ceil(1.3 * req.remaining_bits[n] / (rate * dt)))
