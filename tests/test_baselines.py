@@ -12,7 +12,7 @@ from conftest import MISSIONS
 from companion.model.kinematics import KinematicState, rollout
 from companion.model.mission import Mission
 from companion.planning.astar import astar, blocked_grid
-from companion.planning.dwa import DwaConfig, DwaPlanner, _near, _offsets, _unique_rows, dock, window
+from companion.planning.dwa import DwaConfig, DwaPlanner, _offsets, dock, window
 from companion.planning.obstacles import clearance_m
 from companion.planning.scene import PlanRequest
 
@@ -100,13 +100,28 @@ def test_dwa_window_is_reachable_and_within_the_limits() -> None:
 
 
 def test_dwa_window_unscaled_is_the_sorted_distinct_grid() -> None:
-    """The window's shortcut when no candidate needs scaling (no sort) gives what the general path gives."""
+    """The window's shortcut when no candidate needs scaling (no sort) gives the distinct rows in numpy's order."""
     cfg = DwaConfig()
     a0 = np.array([0.4, -0.2, 0.1])
     cands = window(a0, cfg, 100.0)
-    general = _unique_rows(np.round(a0 + _offsets(cfg), 9))
+    general = np.unique(np.round(a0 + _offsets(cfg), 9), axis=0)
     assert cands.shape == (cfg.samples_xy**2 * cfg.samples_z, 3)
     np.testing.assert_array_equal(cands, general)
+
+
+def test_dwa_window_scaled_is_the_sorted_distinct_scaled_grid() -> None:
+    """Where rows are scaled back to a_max (some onto the same point), the window is numpy's unique rows."""
+    cfg = DwaConfig()
+    sizes = []
+    for a0, a_max in ((np.array([3.0, -2.0, 0.5]), 5.0), (np.zeros(3), 2.0), (np.array([0.0, 0.0, 4.9]), 5.0)):
+        grid = a0 + _offsets(cfg)
+        norm = np.linalg.norm(grid, axis=1)
+        assert norm.max() > a_max
+        expected = np.unique(np.round(grid * np.minimum(1.0, a_max / np.maximum(norm, 1e-9))[:, None], 9), axis=0)
+        got = window(a0, cfg, a_max)
+        np.testing.assert_array_equal(got, expected)
+        sizes.append(len(got))
+    assert min(sizes) < len(_offsets(cfg))  # rows on one ray from a0 scaled onto one point: kept once
 
 
 def test_dwa_candidate_rollouts_agree_with_the_kinematic_rollout() -> None:
@@ -126,24 +141,6 @@ def test_dwa_candidate_rollouts_agree_with_the_kinematic_rollout() -> None:
         np.testing.assert_allclose(pos[c].T, traj.position_m[1:], rtol=0, atol=1e-9)
         np.testing.assert_allclose(vel[c].T, traj.velocity_m_s[1:], rtol=0, atol=1e-9)
         np.testing.assert_allclose(traj.acceleration_m_s2[-1], targets[c], atol=1e-9)
-
-
-def test_dwa_far_obstacles_rule_out_no_candidate() -> None:
-    """The obstacles _near leaves out clear every point of the candidates' box by more than the margin."""
-    m = Mission.from_file(MISSIONS / "reference.toml")
-    rng = np.random.default_rng(3)
-    safe, margin = m.planner.safe_distance_m, DwaConfig().clearance_margin_m
-    left_out = 0
-    for _ in range(200):
-        lo = rng.uniform(-20.0, 120.0, (5, 3))
-        hi = lo + rng.uniform(0.0, 30.0, (5, 3))
-        pts = rng.uniform(lo[:, None, :], hi[:, None, :], (5, 40, 3)).reshape(-1, 3)
-        pts[:, 2] = rng.uniform(0.0, 5.0, len(pts))  # low: only the horizontal margin can clear them
-        near = _near(m.obstacles, lo, hi, safe + margin)
-        for ob in set(m.obstacles) - set(near):
-            left_out += 1
-            assert clearance_m(pts, (ob,), safe).min() >= margin
-    assert left_out > 0
 
 
 def test_dwa_plan_never_leaves_the_window_or_enters_an_obstacle() -> None:

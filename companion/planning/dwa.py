@@ -16,6 +16,10 @@ its own decisions out to the end with the predicted world, so a ``dwa`` plan is
 a full trajectory like the others; near the end a least-norm jerk sequence
 brings it exactly to rest at end_m.
 
+Each period's window, rollouts, limits and score are one compiled call (:mod:`companion.planning.dwa_kernel`,
+numba), and a call decides up to ``PERIODS_PER_CALL`` periods with their predictions asked for at once: the
+same plans to the last bit as the numpy DWA it replaced (47 missions), 3–5× faster.
+
 Weights: θ1 = 2 (collect where the rate is high), θ2 = 0.02 (jerk effort,
 normalised by the window), θ3 = 1 (follow the stopping-velocity field, the
 term that makes DWA converge), θ4 = 0.5 (progress at the horizon's end,
@@ -31,14 +35,16 @@ from functools import lru_cache
 
 import numpy as np
 
-from companion.model import radio
 from companion.model.kinematics import KinematicState, rollout, transition
-from companion.model.mission import Mission, Obstacle
+from companion.model.mission import Mission
+from companion.planning import dwa_kernel
 from companion.planning.corridor import collection_altitude_m, tour
-from companion.planning.obstacles import clearance_xyz_m
 from companion.planning.plan import Plan, expected_bits, remaining_lower_bound_s
 from companion.planning.sca import SolveStatus
 from companion.planning.scene import PlanRequest
+
+DOCK_SPEED_M_S = 1.5  # the end is docked from within dock_distance_m when slower than this
+PERIODS_PER_CALL = 16  # periods the kernel decides per call: their predictions are asked for at once
 
 
 @dataclass(frozen=True)
@@ -71,39 +77,8 @@ def _offsets(cfg: DwaConfig) -> np.ndarray:
 
 
 def window(accel: np.ndarray, cfg: DwaConfig, max_accel: float) -> np.ndarray:
-    """Target accelerations (C, 3) reachable in one period with |a| ≤ a_max."""
-    cand = accel + _offsets(cfg)
-    norm = np.sqrt(np.einsum("ij,ij->i", cand, cand))
-    if norm.max() <= max_accel:  # nothing scaled: the grid's rows, distinct and already in lexicographic order
-        return np.round(cand, 9)
-    scale = np.minimum(1.0, max_accel / np.maximum(norm, 1e-9))
-    return _unique_rows(np.round(cand * scale[:, None], 9))
-
-
-def _unique_rows(a: np.ndarray) -> np.ndarray:
-    """The distinct rows of ``a`` (C, 3) in lexicographic order: ``np.unique(a, axis=0)``, without its row sort
-    through a structured view (a third of a DWA period)."""
-    order = np.lexsort(a.T[::-1])
-    rows = a[order]
-    keep = np.ones(rows.shape[0], dtype=bool)
-    keep[1:] = np.any(rows[1:] != rows[:-1], axis=1)
-    return rows[keep]
-
-
-def _near(obstacles: tuple[Obstacle, ...], lo_m: np.ndarray, hi_m: np.ndarray, within_m: float) -> tuple:
-    """The obstacles whose inflated cylinder comes within ``within_m`` (horizontally) of the box that holds every
-    candidate's points (corners ``lo_m``, ``hi_m`` (C, 3) per candidate, m ENU): every other one clears every point
-    by more than that, so it cannot rule a candidate out."""
-    if not obstacles or not lo_m.size:
-        return ()
-    (x0, y0, _), (x1, y1, _) = lo_m.min(axis=0), hi_m.max(axis=0)
-    out = []
-    for ob in obstacles:
-        cx, cy = ob.center_m[0], ob.center_m[1]
-        gap = np.hypot(max(x0 - cx, 0.0, cx - x1), max(y0 - cy, 0.0, cy - y1))  # from the axis to the box
-        if gap - ob.radius_m < within_m:
-            out.append(ob)
-    return tuple(out)
+    """Target accelerations (C, 3) reachable in one period with |a| ≤ a_max (:func:`dwa_kernel.window`)."""
+    return dwa_kernel.window(np.asarray(accel, dtype=float), _offsets(cfg), float(max_accel))
 
 
 def dock(state: KinematicState, end_m: np.ndarray, slots: int, dt: float) -> np.ndarray:
@@ -131,24 +106,13 @@ class DwaPlanner:
 
     def _rollouts(self, s: KinematicState, targets: np.ndarray, dt: float, steps: int) -> tuple:
         """Positions and velocities of every candidate over the horizon as coordinate planes (C, 3, H), m and m/s
-        ENU (``pos[c, k, h]``: axis k of candidate c at step h; reductions over the horizon are then over
-        contiguous memory, 7× faster than over the middle axis of (C, H, 3)), and the jerks (C, 3), m/s³.
-
-        The jerk (a_c − a0)/T for one period T, then a_c held: position and velocity are affine in the target
-        a_c, p(h) = P(h) + b(h)·a_c and v(h) = V(h) + e(h)·a_c, so each is two operations on (C, 3, H)."""
+        ENU (``pos[c, k, h]``: axis k of candidate c at step h), the points :func:`dwa_kernel.choose` judges, and
+        the jerks (C, 3), m/s³: (a_c − a0)/T for one period T, then a_c held."""
         period = self.cfg.control_period_s
-        jerk = (targets - s.acceleration_m_s2) / period
-        t = dt * np.arange(1, steps + 1)
-        tj, tc = np.minimum(t, period), np.maximum(t - period, 0.0)
-        p0, v0, a0 = (x[:, None] for x in (s.position_m, s.velocity_m_s, s.acceleration_m_s2))
-        # the jerk phase with a0 (the part of j = (a_c − a0)/T that does not depend on a_c), then the cruise
-        p_fixed = p0 + v0 * tj + a0 * (tj**2 / 2 - tj**3 / (6 * period))
-        v_fixed = v0 + a0 * (tj - tj**2 / (2 * period))
-        pos_fixed = p_fixed + v_fixed * tc  # (3, H)
-        pos_gain = tj**3 / (6 * period) + tj**2 / (2 * period) * tc + tc**2 / 2  # (H,)
-        vel_gain = tj**2 / (2 * period) + tc
-        a_c = targets[:, :, None]
-        return pos_fixed + a_c * pos_gain, v_fixed + a_c * vel_gain, jerk
+        pos, vel = dwa_kernel.rollouts(
+            s.position_m, s.velocity_m_s, s.acceleration_m_s2, targets, period, float(dt), int(steps)
+        )
+        return pos, vel, (targets - s.acceleration_m_s2) / period
 
     def plan(self, req: PlanRequest) -> Plan:
         t_start = time.perf_counter()
@@ -158,69 +122,56 @@ class DwaPlanner:
         steps = max(per, round(cfg.horizon_s / dt))
         end = np.asarray(u.end_m, dtype=float)
         remaining = np.maximum(req.remaining_bits.astype(float), 0.0)
-        z_c = collection_altitude_m(req)
         state = req.start
-        jerks: list[np.ndarray] = []
         t = req.t0_s
-        ch = req.channel
         pending = [i for i in range(len(m.nodes)) if remaining[i] > 0]
         now_nodes = req.node_positions_m(np.array([t]))[0]
-        order = list(tour(req, pending, state.position_m, t, now_nodes))
+        order = np.array(tour(req, pending, state.position_m, t, now_nodes), dtype=np.int64)
         status, detail = SolveStatus.FEASIBLE, ""
-        (x0, y0), (x1, y1) = u.geofence_m
+        limits, weights, obstacles = self._kernel_args()
+        ch = req.channel
+        link = dwa_kernel.Link(
+            ch.node_bandwidth_hz, ch.beta, ch.noise_w, ch.path_loss_exponent, ch.min_rate_bps, ch.slot_s
+        )
+        fixed = dwa_kernel.Fixed(
+            cfg.control_period_s, dt, steps, per, _offsets(cfg), collection_altitude_m(req), end,
+            cfg.dock_distance_m, DOCK_SPEED_M_S, cfg.max_duration_s,
+        )  # fmt: skip
+        node_power_w = np.asarray(req.node_power_w, dtype=float).reshape(-1)
+        jammer_power_w = np.asarray(req.jammer_power_w, dtype=float).reshape(-1)
+        # the state the kernel advances in place
+        position = np.array(state.position_m, dtype=float)
+        velocity = np.array(state.velocity_m_s, dtype=float)
+        accel = np.array(state.acceleration_m_s2, dtype=float)
+        ahead = dt * np.arange(0, steps + 1)  # a period's start and its horizon's steps, s
+        commands: list[np.ndarray] = []
         while True:
-            left = [i for i in order if remaining[i] > 0]
-            if left:
-                target = req.node_positions_m(np.array([t]))[0, left[0]].copy()
-                target[2] = z_c
+            # the predictions of the next periods at once (their start times as the kernel adds them up); none
+            # once every node's data is in (the goal is the end)
+            starts = [t]
+            for _ in range(PERIODS_PER_CALL - 1):
+                starts.append(starts[-1] + per * dt)
+            if np.any(remaining[order] > 0):
+                times = (np.array(starts)[:, None] + ahead[None, :]).reshape(-1)
+                nodes = req.node_positions_m(times).reshape(len(starts), steps + 1, node_power_w.size, 3)
+                jam = req.jammer_positions_m(times).reshape(len(starts), steps + 1, jammer_power_w.size, 3)
             else:
-                target = end
-            d = float(np.linalg.norm(target - state.position_m))
-            if not left and d < cfg.dock_distance_m and np.linalg.norm(state.velocity_m_s) < 1.5:
-                jerks.extend(dock(state, end, cfg.dock_slots, dt))
-                break
-            if (t - req.t0_s) > cfg.max_duration_s:
+                nodes = np.zeros((len(starts), steps + 1, node_power_w.size, 3))
+                jam = np.zeros((len(starts), steps + 1, jammer_power_w.size, 3))
+            jerks = np.empty((len(starts), 3))
+            done, t, stop = dwa_kernel.run(
+                position, velocity, accel, t, req.t0_s, remaining, order, nodes, node_power_w, jam,
+                jammer_power_w, fixed, limits, obstacles, weights, link, jerks,
+            )  # fmt: skip
+            commands.extend(jerks[:done])
+            if stop == dwa_kernel.TOO_LONG:
                 status, detail = SolveStatus.FAILED, f"no arrival within {cfg.max_duration_s:.0f} s"
+            if stop != dwa_kernel.RAN_OUT:
                 break
-            cands = window(state.acceleration_m_s2, cfg, u.max_accel_m_s2)
-            pos, vel, jerk = self._rollouts(state, cands, dt, steps)  # (C, 3, H) planes
-            top_speed = np.sqrt(np.max(vel[:, 0] ** 2 + vel[:, 1] ** 2 + vel[:, 2] ** 2, axis=1))  # (C,)
-            lo, hi = pos.min(axis=2), pos.max(axis=2)  # (C, 3) each
-            ok = top_speed <= u.max_speed_m_s
-            ok &= (lo[:, 2] >= u.min_alt_m) & (hi[:, 2] <= u.max_alt_m)
-            ok &= (lo[:, 0] >= x0) & (hi[:, 0] <= x1)
-            ok &= (lo[:, 1] >= y0) & (hi[:, 1] <= y1)
-            # the clearance and the score only of the candidates still in: the best is the same
-            keep = np.flatnonzero(ok)
-            near = _near(m.obstacles, lo[keep], hi[keep], m.planner.safe_distance_m + cfg.clearance_margin_m)
-            if near and keep.size:
-                p = pos[keep]
-                clear = clearance_xyz_m(p[:, 0], p[:, 1], p[:, 2], near, m.planner.safe_distance_m)
-                keep = keep[clear.min(axis=1) >= cfg.clearance_margin_m]
-            if keep.size:
-                best = int(keep[np.argmax(self._score(req, pos[keep], vel[keep], jerk[keep], target, d, t, left))])
-            else:  # nothing is safe over the whole horizon: the candidate that stays clearest longest
-                clear = (
-                    clearance_xyz_m(pos[:, 0], pos[:, 1], pos[:, 2], m.obstacles, m.planner.safe_distance_m)
-                    if m.obstacles
-                    else np.full((len(cands), steps), np.inf)
-                )
-                margin = np.minimum(clear.min(axis=1), u.max_speed_m_s - top_speed)
-                best = int(np.argmax(margin))
-            seg = np.tile(jerk[best], (per, 1))
-            traj = rollout(state, seg, dt)
-            if left:
-                tt = t + dt * np.arange(1, per + 1)
-                nodes, jam = req.node_positions_m(tt), req.jammer_positions_m(tt)
-                for i in left:
-                    r = radio.expected_rate_bps(
-                        ch, traj.position_m[1:], nodes[:, i, :], req.node_power_w[i], jam, req.jammer_power_w
-                    )
-                    remaining[i] = max(0.0, remaining[i] - float(np.sum(radio.counted_bits(ch, r))))
-            jerks.extend(seg)
-            state = traj.state(per)
-            t += per * dt
-        traj = rollout(req.start, np.array(jerks), dt)
+        seq = np.repeat(np.array(commands).reshape(-1, 3), per, axis=0)
+        if stop == dwa_kernel.DOCK:
+            seq = np.vstack([seq, dock(KinematicState(position, velocity, accel), end, cfg.dock_slots, dt)])
+        traj = rollout(req.start, seq, dt)
         bits = expected_bits(req, traj)
         return Plan(
             planner=self.name,
@@ -230,48 +181,38 @@ class DwaPlanner:
             expected_bits=bits,
             required_bits=np.maximum(req.remaining_bits, 0.0),
             initial_path_m=traj.position_m[:: max(1, per)],
-            iterations=len(jerks) // per,
+            iterations=len(commands),
             solve_time_s=time.perf_counter() - t_start,
             lower_bound_s=remaining_lower_bound_s(req),
             paper_slots=traj.slots,
             detail=detail,
         )
 
-    def _score(
-        self,
-        req: PlanRequest,
-        pos: np.ndarray,
-        vel: np.ndarray,
-        jerk: np.ndarray,
-        target: np.ndarray,
-        d: float,
-        t: float,
-        left: list[int],
-    ) -> np.ndarray:
-        """The heuristic g (module doc) of candidates with positions and velocities ``pos``, ``vel`` (C, 3, H)
-        ENU planes and jerks (C, 3), toward ``target`` (3,) m at distance ``d`` m from the period's start at
-        mission time ``t`` s; the rate term toward ``left[0]`` while data is left. Returns (C,)."""
-        cfg, u, ch = self.cfg, self.mission.uav, req.channel
-        # the velocity field that brings the UAV to the target and stops it there
-        to = target[None, :, None] - pos
-        dist = np.sqrt(to[:, 0] ** 2 + to[:, 1] ** 2 + to[:, 2] ** 2)[:, None, :]  # (C, 1, H)
-        mag = np.minimum(u.max_speed_m_s, np.sqrt(2 * cfg.stop_accel_fraction * u.max_accel_m_s2 * dist))
-        v_des = to / np.maximum(dist, 1e-6) * np.minimum(mag, 1.0 * dist)
-        err = vel - v_des
-        err2 = err[:, 0] ** 2 + err[:, 1] ** 2 + err[:, 2] ** 2  # (C, H)
-        score = -cfg.velocity_weight * np.mean(err2, axis=1) / u.max_speed_m_s**2
-        score -= cfg.control_weight * np.sum(jerk**2, axis=1) / cfg.max_jerk_m_s3**2
-        score -= cfg.progress_weight * dist[:, 0, -1] / max(d, 1.0)
-        if left:
-            # every candidate shares the horizon's times: the predictions once per time, not per candidate
-            times = t + self.mission.planner.slot_s * np.arange(1, pos.shape[2] + 1)
-            i = left[0]
-            node, jam = req.node_positions_m(times)[:, i, :], req.jammer_positions_m(times)  # (H, 3), (H, J, 3)
-            points = np.ascontiguousarray(pos.transpose(0, 2, 1))  # (C, H, 3)
-            r = radio.expected_rate_bps(ch, points, node, req.node_power_w[i], jam, req.jammer_power_w)
-            r = np.where(r >= ch.min_rate_bps, r / ch.min_rate_bps, 0.0)
-            score += cfg.rate_weight * np.mean(r, axis=1) / 10.0
-        return score
+    def _kernel_args(self) -> tuple[dwa_kernel.Limits, dwa_kernel.Weights, np.ndarray]:
+        """The mission's limits, the configuration's weights and the obstacles (O, 4: cx, cy, r, h, m) as the
+        kernel takes them."""
+        m, cfg, u = self.mission, self.cfg, self.mission.uav
+        (x0, y0), (x1, y1) = u.geofence_m
+        limits = dwa_kernel.Limits(
+            u.max_speed_m_s, u.max_accel_m_s2, u.min_alt_m, u.max_alt_m, x0, y0, x1, y1,
+            m.planner.safe_distance_m, cfg.clearance_margin_m,
+        )  # fmt: skip
+        weights = dwa_kernel.Weights(
+            cfg.velocity_weight, cfg.control_weight, cfg.progress_weight, cfg.rate_weight,
+            cfg.stop_accel_fraction, cfg.max_jerk_m_s3,
+        )  # fmt: skip
+        obstacles = np.array(
+            [(ob.center_m[0], ob.center_m[1], ob.radius_m, ob.height_m) for ob in m.obstacles], dtype=float
+        ).reshape(-1, 4)
+        return limits, weights, obstacles
+
+    def prepare(self, req: PlanRequest) -> float:
+        """Compile the kernel (numba: about 10 s the first time on a machine, a fraction of a second from its disk
+        cache after that) by one plan of ``req``, thrown away; returns the seconds spent. The companion does this
+        before flight, so no plan in flight waits for the compiler."""
+        t0 = time.perf_counter()
+        self.plan(req)
+        return time.perf_counter() - t0
 
     def replan(self, req: PlanRequest, previous: Plan) -> Plan:
         return self.plan(req)

@@ -127,7 +127,8 @@ def figures(mission: Mission, runs: list[Run], out: Path) -> list[Path]:
             ax.set_xlabel("mission time (s)")
             ax.set_ylabel(ylabel)
             ax.grid(alpha=0.3)
-        axes[0][0].legend(fontsize=7)
+        if axes[0][0].get_legend_handles_labels()[0]:  # a flight that never planned draws no line
+            axes[0][0].legend(fontsize=7)
         fig.tight_layout()
         path = out / f"{name}.png"
         fig.savefig(path, dpi=110)
