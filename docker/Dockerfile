@@ -27,7 +27,8 @@ COPY missions ./missions
 ENV PATH=/opt/corridor/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     MPLBACKEND=Agg \
-    CORRIDOR_CACHE=/home/corridor/.cache/corridor
+    CORRIDOR_CACHE=/home/corridor/.cache/corridor \
+    NUMBA_CACHE_DIR=/home/corridor/.cache/corridor/numba
 USER corridor
 ENTRYPOINT ["corridor"]
 CMD ["sitl", "missions/reference.toml", "--out", "runs/reference"]

@@ -18,6 +18,9 @@ from pathlib import Path
 import pytest
 from flights import check_flight, check_recordings, check_report
 
+from companion.bench import run as run_bench
+from companion.model.mission import Mission
+
 pytestmark = [pytest.mark.container, pytest.mark.slow]
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "docker" / "compose.yaml"
@@ -60,3 +63,15 @@ def test_compose_flies_the_reference_mission(tmp_path: Path) -> None:
     assert json.loads((out / "companion.json").read_text())["exit"] == "completed"
     check_recordings(out, summary)
     check_report(out, summary, tmp_path)
+    # the same image plans with dwa: its compiled kernel builds in the slimmed environment, as uid 1000, and its
+    # plans are the ones this process makes (the bench's first plan and every replan of the reference mission)
+    bench = subprocess.run(
+        ["podman", "run", "--rm", "localhost/corridor:latest", "bench", "missions/reference.toml", "--planner", "dwa"],
+        capture_output=True, text=True, timeout=600, check=False,
+    )  # fmt: skip
+    assert bench.returncode == 0, bench.stderr[-3000:]
+    inside = json.loads(bench.stdout)
+    here = run_bench(Mission.from_file(ROOT / "missions" / "reference.toml"), "dwa")
+    assert inside["status"] == "feasible" and inside["warm_status"] == {"feasible": inside["warm_replans"]}
+    for key in ("mission_time_s", "warm_replans", "final_mission_time_s", "iterations"):
+        assert inside[key] == here[key], key
