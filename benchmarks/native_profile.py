@@ -56,6 +56,7 @@ CATEGORIES = (
     "numpy and libm",
     "Python interpreter",
     "C library and kernel (allocation, copies, pages)",
+    "compiled kernels (numba: the DWA period)",
     "other",
 )
 #: Which part of the program a Python sample is in: the first that matches, searched from the innermost frame.
@@ -84,7 +85,9 @@ def category(symbol: str, dso: str) -> str:
         return CATEGORIES[5]
     if lib.startswith(("libc.", "libc-", "libstdc++", "ld-linux")) or "kernel" in lib:
         return CATEGORIES[6]
-    return CATEGORIES[7]
+    if "llvmlite" in lib or dso in ("[unknown]", "//anon", "[anon]") or lib.startswith("perf-"):
+        return CATEGORIES[7]  # code numba compiled at run time lives in anonymous memory that perf cannot name
+    return CATEGORIES[8]
 
 
 def part(frames: list[str]) -> str:

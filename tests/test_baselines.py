@@ -11,6 +11,7 @@ from conftest import MISSIONS
 
 from companion.model.kinematics import KinematicState, rollout
 from companion.model.mission import Mission
+from companion.planning import dwa_kernel
 from companion.planning.astar import astar, blocked_grid
 from companion.planning.dwa import DwaConfig, DwaPlanner, _offsets, dock, window
 from companion.planning.obstacles import clearance_m
@@ -133,7 +134,10 @@ def test_dwa_candidate_rollouts_agree_with_the_kinematic_rollout() -> None:
     per, steps = round(cfg.control_period_s / dt), round(cfg.horizon_s / dt)
     start = KinematicState(np.array([10.0, -5.0, 20.0]), np.array([3.0, 1.0, -0.5]), np.array([1.0, -2.0, 0.5]))
     targets = window(start.acceleration_m_s2, cfg, m.uav.max_accel_m_s2)
-    pos, vel, jerk = planner._rollouts(start, targets, dt, steps)
+    pos, vel = dwa_kernel.rollouts(
+        start.position_m, start.velocity_m_s, start.acceleration_m_s2, targets, cfg.control_period_s, dt, steps
+    )
+    jerk = (targets - start.acceleration_m_s2) / cfg.control_period_s
     assert pos.shape == vel.shape == (len(targets), 3, steps)
     for c in range(0, len(targets), 7):
         seq = np.vstack([np.tile(jerk[c], (per, 1)), np.zeros((steps - per, 3))])

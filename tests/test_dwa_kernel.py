@@ -61,7 +61,9 @@ def _numpy_choice(planner: DwaPlanner, req: PlanRequest, s: KinematicState, goal
     dt = m.planner.slot_s
     steps = round(cfg.horizon_s / dt)
     cands = window(s.acceleration_m_s2, cfg, u.max_accel_m_s2)
-    pos, vel, jerk = planner._rollouts(s, cands, dt, steps)
+    period = cfg.control_period_s
+    pos, vel = dwa_kernel.rollouts(s.position_m, s.velocity_m_s, s.acceleration_m_s2, cands, period, dt, steps)
+    jerk = (cands - s.acceleration_m_s2) / period
     speed = np.sqrt((vel**2).sum(axis=1)).max(axis=1)
     (x0, y0), (x1, y1) = u.geofence_m
     lo, hi = pos.min(axis=2), pos.max(axis=2)

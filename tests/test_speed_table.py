@@ -72,6 +72,7 @@ def test_the_profile_attributes_samples_to_their_figure_and_category() -> None:
         + ["  10.500: 7f02 casadi::SXElem::SXElem (/v/casadi/libcasadi.so.3.7)"]  # the build before warm
         + ["  20.500: 7f03 casadi::SXFunction::init (/v/casadi/libcasadi.so.3.7)"]
         + ["  21.500: 7f04 _PyEval_EvalFrameDefault (/usr/lib/libpython3.11.so.1.0)"]
+        + ["  21.600: 7f06 [unknown] ([unknown])"]  # numba's compiled code
         + ["  30.000: 7f05 malloc (/usr/lib/libc.so.6)", "not a sample"]  # after every mark: no figure
     )
     native = script.parse_perf(perf, timeline)
@@ -80,6 +81,7 @@ def test_the_profile_attributes_samples_to_their_figure_and_category() -> None:
     assert native["warm replans"].functions.most_common(1) == [("casadi::SXFunction::eval (libcasadi.so.3.7)", 7)]
     assert native["build (second start)"].categories[cats[3]] == 1
     assert native["cold plan (second start)"].categories[cats[5]] == 1
+    assert native["cold plan (second start)"].categories[cats[7]] == 1
     assert set(native) == {"warm replans", "build (second start)", "cold plan (second start)"}
     top = "<module> (benchmarks/native_profile.py:1);main (benchmarks/native_profile.py:2)"
     raw = "\n".join(

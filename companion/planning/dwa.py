@@ -104,16 +104,6 @@ class DwaPlanner:
         self.mission = mission
         self.cfg = config or DwaConfig()
 
-    def _rollouts(self, s: KinematicState, targets: np.ndarray, dt: float, steps: int) -> tuple:
-        """Positions and velocities of every candidate over the horizon as coordinate planes (C, 3, H), m and m/s
-        ENU (``pos[c, k, h]``: axis k of candidate c at step h), the points :func:`dwa_kernel.choose` judges, and
-        the jerks (C, 3), m/s³: (a_c − a0)/T for one period T, then a_c held."""
-        period = self.cfg.control_period_s
-        pos, vel = dwa_kernel.rollouts(
-            s.position_m, s.velocity_m_s, s.acceleration_m_s2, targets, period, float(dt), int(steps)
-        )
-        return pos, vel, (targets - s.acceleration_m_s2) / period
-
     def plan(self, req: PlanRequest) -> Plan:
         t_start = time.perf_counter()
         m, cfg = self.mission, self.cfg

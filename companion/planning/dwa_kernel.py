@@ -4,9 +4,11 @@
 of the reference mission is about 130 periods of 147 candidates over a 30-step horizon. In numpy that was some 60
 calls on (C, 3, H) arrays per period (0.7–0.9 ms); here it is one call, compiled by numba (``nogil``: the setpoint
 stream runs beside it), that walks each candidate's horizon once and stops at its first broken limit. The
-arithmetic is DWA's (module doc there); two pieces restate formulas that live elsewhere, and the tests hold them
-to those: :func:`rate_bps` is :func:`companion.model.radio.expected_rate_bps` at one point, :func:`clearance_m`
-is :func:`companion.planning.obstacles.clearance_m` at one point.
+arithmetic is DWA's (module doc there); three pieces restate formulas that live elsewhere, and
+``tests/test_dwa_kernel.py`` holds them to those: :func:`rate_bps` is
+:func:`companion.model.radio.expected_rate_bps` at one point, :func:`clearance_m` is
+:func:`companion.planning.obstacles.clearance_m` at one point, and :func:`run` advances the state by the
+increments of :func:`companion.model.kinematics.rollout`, summed as it sums them (to the last bit).
 
 Compiled on first use and cached on disk by numba (``__pycache__`` beside this file, or ``NUMBA_CACHE_DIR``).
 Arrays are float64, m, m/s, m/s² ENU; times s.
@@ -155,6 +157,29 @@ def _horizon(
     return p_fixed, v_fixed, pos_gain, vel_gain
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _point(
+    p_fixed: np.ndarray,
+    v_fixed: np.ndarray,
+    pos_gain: np.ndarray,
+    vel_gain: np.ndarray,
+    targets_m_s2: np.ndarray,
+    c: int,
+    h: int,
+) -> tuple:
+    """Position and velocity (x, y, z, vx, vy, vz) at step ``h`` of candidate ``c`` of ``targets`` (C, 3), from
+    :func:`_horizon`'s affine form (indexed, not sliced: a view per point costs more than the point)."""
+    ax, ay, az = targets_m_s2[c, 0], targets_m_s2[c, 1], targets_m_s2[c, 2]
+    return (
+        p_fixed[0, h] + ax * pos_gain[h],
+        p_fixed[1, h] + ay * pos_gain[h],
+        p_fixed[2, h] + az * pos_gain[h],
+        v_fixed[0, h] + ax * vel_gain[h],
+        v_fixed[1, h] + ay * vel_gain[h],
+        v_fixed[2, h] + az * vel_gain[h],
+    )
+
+
 @njit(cache=True, nogil=True)
 def rollouts(
     position_m: np.ndarray,
@@ -172,10 +197,10 @@ def rollouts(
     pos = np.empty((n, 3, steps))
     vel = np.empty((n, 3, steps))
     for c in range(n):
-        for k in range(3):
-            for h in range(steps):
-                pos[c, k, h] = p_fixed[k, h] + targets_m_s2[c, k] * pos_gain[h]
-                vel[c, k, h] = v_fixed[k, h] + targets_m_s2[c, k] * vel_gain[h]
+        for h in range(steps):
+            x, y, z, vx, vy, vz = _point(p_fixed, v_fixed, pos_gain, vel_gain, targets_m_s2, c, h)
+            pos[c, 0, h], pos[c, 1, h], pos[c, 2, h] = x, y, z
+            vel[c, 0, h], vel[c, 1, h], vel[c, 2, h] = vx, vy, vz
     return pos, vel
 
 
@@ -299,16 +324,10 @@ def choose(
     min_sinr = (2.0 ** (link.min_rate_bps / link.node_bandwidth_hz) - 1.0) * (1.0 - 1e-9)
     best, best_score = -1, -math.inf
     for c in range(n):
-        ax, ay, az = targets_m_s2[c, 0], targets_m_s2[c, 1], targets_m_s2[c, 2]
         ok = True
         err2_sum, rate_sum, last_dist = 0.0, 0.0, 0.0
         for h in range(steps):
-            vx = v_fixed[0, h] + ax * vel_gain[h]
-            vy = v_fixed[1, h] + ay * vel_gain[h]
-            vz = v_fixed[2, h] + az * vel_gain[h]
-            x = p_fixed[0, h] + ax * pos_gain[h]
-            y = p_fixed[1, h] + ay * pos_gain[h]
-            z = p_fixed[2, h] + az * pos_gain[h]
+            x, y, z, vx, vy, vz = _point(p_fixed, v_fixed, pos_gain, vel_gain, targets_m_s2, c, h)
             if (
                 vx * vx + vy * vy + vz * vz > vmax2
                 or z < limits.min_alt_m
@@ -353,16 +372,10 @@ def choose(
     best_margin = -math.inf
     best = 0
     for c in range(n):
-        ax, ay, az = targets_m_s2[c, 0], targets_m_s2[c, 1], targets_m_s2[c, 2]
         clear, top2 = math.inf, 0.0
         for h in range(steps):
-            vx = v_fixed[0, h] + ax * vel_gain[h]
-            vy = v_fixed[1, h] + ay * vel_gain[h]
-            vz = v_fixed[2, h] + az * vel_gain[h]
+            x, y, z, vx, vy, vz = _point(p_fixed, v_fixed, pos_gain, vel_gain, targets_m_s2, c, h)
             top2 = max(top2, vx * vx + vy * vy + vz * vz)
-            x = p_fixed[0, h] + ax * pos_gain[h]
-            y = p_fixed[1, h] + ay * pos_gain[h]
-            z = p_fixed[2, h] + az * pos_gain[h]
             clear = min(clear, clearance_m(x, y, z, obstacles, safe))
         headroom = min(clear, vmax - math.sqrt(top2))
         if headroom > best_margin:
