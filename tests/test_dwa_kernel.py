@@ -19,10 +19,6 @@ from companion.planning.obstacles import clearance_m, clearance_xyz_m
 from companion.planning.scene import PlanRequest
 
 
-def _link(ch: radio.Channel) -> dwa_kernel.Link:
-    return dwa_kernel.Link(ch.node_bandwidth_hz, ch.beta, ch.noise_w, ch.path_loss_exponent, ch.min_rate_bps, ch.slot_s)
-
-
 @pytest.mark.parametrize("alpha", [2.0, 2.7])
 @pytest.mark.parametrize("jammers", [0, 1, 3])
 def test_the_kernels_rate_is_the_channel_models(alpha: float, jammers: int) -> None:
@@ -35,7 +31,10 @@ def test_the_kernels_rate_is_the_channel_models(alpha: float, jammers: int) -> N
     jam_w = rng.uniform(0.05, 2.0, jammers)
     node_w = 0.3
     expected = radio.expected_rate_bps(ch, uav, node, node_w, jam, jam_w)
-    got = [dwa_kernel.rate_bps(*uav[k], node[k], node_w, jam[k], jam_w, _link(ch)) for k in range(len(uav))]
+    got = [
+        dwa_kernel.rate_bps(*uav[k], node[k], node_w, jam[k], jam_w, dwa_kernel.Link.from_channel(ch))
+        for k in range(len(uav))
+    ]
     np.testing.assert_allclose(got, expected, rtol=1e-12, atol=0)
     assert np.ptp(expected) > 1e3  # near and far points: the rate spans a range
 
@@ -119,7 +118,8 @@ def test_the_kernel_chooses_the_numpy_dwas_best_candidate(name: str) -> None:
             s.position_m, s.velocity_m_s, s.acceleration_m_s2, cands, cfg.control_period_s, dt, steps, limits,
             obstacles, goal, float(np.linalg.norm(goal - s.position_m)), weights, True,
             np.ascontiguousarray(req.node_positions_m(times)[1:, node]), float(req.node_power_w[node]),
-            req.jammer_positions_m(times)[1:], np.asarray(req.jammer_power_w, dtype=float), _link(req.channel),
+            req.jammer_positions_m(times)[1:], np.asarray(req.jammer_power_w, dtype=float),
+            dwa_kernel.Link.from_channel(req.channel),
         )  # fmt: skip
         fallbacks += fell_back
         # the same candidate, or one whose numpy score ties the best to rounding
@@ -155,7 +155,7 @@ def test_the_kernel_advances_the_state_as_the_kinematic_rollout_of_its_commands(
     done, t, stop = dwa_kernel.run(
         position, velocity, accel, 0.0, 0.0, remaining, np.arange(len(m.nodes)), nodes,
         np.asarray(req.node_power_w, float), jam, np.asarray(req.jammer_power_w, float), fixed, limits, obstacles,
-        weights, _link(req.channel), jerks,
+        weights, dwa_kernel.Link.from_channel(req.channel), jerks,
     )  # fmt: skip
     assert (done, stop) == (periods, dwa_kernel.RAN_OUT)
     assert t == pytest.approx(periods * per * dt)

@@ -119,10 +119,7 @@ class DwaPlanner:
         order = np.array(tour(req, pending, state.position_m, t, now_nodes), dtype=np.int64)
         status, detail = SolveStatus.FEASIBLE, ""
         limits, weights, obstacles = self._kernel_args()
-        ch = req.channel
-        link = dwa_kernel.Link(
-            ch.node_bandwidth_hz, ch.beta, ch.noise_w, ch.path_loss_exponent, ch.min_rate_bps, ch.slot_s
-        )
+        link = dwa_kernel.Link.from_channel(req.channel)
         fixed = dwa_kernel.Fixed(
             cfg.control_period_s, dt, steps, per, _offsets(cfg), collection_altitude_m(req), end,
             cfg.dock_distance_m, DOCK_SPEED_M_S, cfg.max_duration_s,

@@ -22,6 +22,8 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from companion.model import radio
+
 
 class Limits(NamedTuple):
     """What a candidate must stay within over its horizon (the mission's UAV and planner)."""
@@ -58,6 +60,10 @@ class Link(NamedTuple):
     path_loss_exponent: float
     min_rate_bps: float
     slot_s: float
+
+    @classmethod
+    def from_channel(cls, ch: radio.Channel) -> Link:
+        return cls(ch.node_bandwidth_hz, ch.beta, ch.noise_w, ch.path_loss_exponent, ch.min_rate_bps, ch.slot_s)
 
 
 class Fixed(NamedTuple):
@@ -217,25 +223,11 @@ def clearance_m(x_m: float, y_m: float, z_m: float, obstacles: np.ndarray, safe_
     return out
 
 
-@njit(cache=True, nogil=True)
-def sinr(
-    x_m: float,
-    y_m: float,
-    z_m: float,
-    node_m: np.ndarray,
-    node_power_w: float,
-    jammers_m: np.ndarray,
-    jammer_power_w: np.ndarray,
-    link,
-) -> float:
-    """The expected SINR (linear) of the node at ``node_m`` (3,) of ``node_power_w`` at one UAV point, jammers
-    ``jammers_m`` (J, 3) of ``jammer_power_w`` (J,): 1/(S·I), S = d_n^α, I = Σ_j (p_j/p_n) d_j^−α + σ²/(p_n β)."""
-    ratio = jammer_power_w / node_power_w
-    i_noise = link.noise_w / (node_power_w * link.beta)
-    return _sinr(
-        x_m, y_m, z_m, node_m.reshape(1, 3), jammers_m.reshape(1, -1, 3), 0, ratio, i_noise,
-        link.path_loss_exponent / 2.0,
-    )  # fmt: skip
+@njit(cache=True, nogil=True, inline="always")
+def _node_terms(node_power_w: float, jammer_power_w: np.ndarray, link) -> tuple:
+    """What :func:`_sinr` takes of a node of ``node_power_w`` (W): the jammers' power ratios p_j/p_n (J,), the noise
+    term σ²/(p_n β) and α/2."""
+    return jammer_power_w / node_power_w, link.noise_w / (node_power_w * link.beta), link.path_loss_exponent / 2.0
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -250,10 +242,10 @@ def _sinr(
     i_noise: float,
     half_alpha: float,
 ) -> float:
-    """:func:`sinr` against row ``h`` of the node's positions (H, 3) and the jammers' (H, J, 3), indexed here
-    rather than sliced by the caller (a view per point was a third of a period), with the jammers' power ratios
-    p_j/p_n (J,) and the noise term σ²/(p_n β) given; the free-space exponent α = 2 (every shipped mission)
-    without ``pow``."""
+    """The expected SINR (linear) of :func:`rate_bps` against row ``h`` of the node's positions (H, 3) and the
+    jammers' (H, J, 3), indexed here rather than sliced by the caller (a view per point was a third of a
+    period), with :func:`_node_terms` given; the free-space exponent α = 2 (every shipped mission) without
+    ``pow``."""
     dx, dy, dz = x_m - node_m[h, 0], y_m - node_m[h, 1], z_m - node_m[h, 2]
     d2 = dx * dx + dy * dy + dz * dz
     i_term = i_noise
@@ -278,8 +270,11 @@ def rate_bps(
     jammer_power_w: np.ndarray,
     link,
 ) -> float:
-    """The expected rate (bit/s) at one UAV point, (B/N) log2(1 + SINR); arguments as :func:`sinr`."""
-    q = sinr(x_m, y_m, z_m, node_m, node_power_w, jammers_m, jammer_power_w, link)
+    """The expected rate (bit/s) of the node at ``node_m`` (3,) of ``node_power_w`` at one UAV point, jammers
+    ``jammers_m`` (J, 3) of ``jammer_power_w`` (J,): (B/N) log2(1 + 1/(S·I)), S = d_n^α,
+    I = Σ_j (p_j/p_n) d_j^−α + σ²/(p_n β)."""
+    ratio, i_noise, half_alpha = _node_terms(node_power_w, jammer_power_w, link)
+    q = _sinr(x_m, y_m, z_m, node_m.reshape(1, 3), jammers_m.reshape(1, -1, 3), 0, ratio, i_noise, half_alpha)
     return link.node_bandwidth_hz * math.log2(1.0 + q)
 
 
@@ -316,9 +311,7 @@ def choose(
     vmax, amax = limits.max_speed_m_s, limits.max_accel_m_s2
     vmax2, stop2 = vmax**2, 2 * weights.stop_accel_fraction * amax
     safe, margin = limits.safe_distance_m, limits.clearance_margin_m
-    ratio = jammer_power_w / node_power_w
-    i_noise = link.noise_w / (node_power_w * link.beta)
-    half_alpha = link.path_loss_exponent / 2.0
+    ratio, i_noise, half_alpha = _node_terms(node_power_w, jammer_power_w, link)
     # under this SINR the rate is under r_min and counts 0: no log to take (the margin keeps the boundary's own
     # test on the rate)
     min_sinr = (2.0 ** (link.min_rate_bps / link.node_bandwidth_hz) - 1.0) * (1.0 - 1e-9)
@@ -414,7 +407,6 @@ def run(
     Returns (periods done, mission time after them, what it stopped at: RAN_OUT, DOCK or TOO_LONG)."""
     per, dt = fixed.slots_per_period, fixed.slot_s
     dt2, dt3 = dt**2.0, dt**3.0
-    half_alpha = link.path_loss_exponent / 2.0
     goal = np.empty(3)
     points = np.empty((per, 3))
     for p in range(nodes_m.shape[0]):
@@ -457,8 +449,7 @@ def run(
         for i in order:
             if remaining_bits[i] <= 0:
                 continue
-            ratio = jammer_power_w / node_power_w[i]
-            i_noise = link.noise_w / (node_power_w[i] * link.beta)
+            ratio, i_noise, half_alpha = _node_terms(node_power_w[i], jammer_power_w, link)
             node_p = nodes_m[p, :, i]
             bits = 0.0
             for slot in range(per):
