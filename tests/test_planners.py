@@ -25,6 +25,7 @@ from companion.planning.planners import (
     SHORTEN_EVERY_MAX,
     CfcScaPlanner,
     Planner,
+    _capped,
     cold_replan,
     fallback,
     make_planner,
@@ -420,6 +421,35 @@ def test_a_cold_replan_in_flight_stops_within_its_tolerance_of_the_full_search(r
     bad = [v for v in violations(truth, data) if "start" not in v]
     assert [v for v in bad if not v.startswith("node")] == []
     assert expected_data_bits(truth, data)["n1"] >= 0.99 * owed[0]  # the true motion: the oracle's
+
+
+def test_warm_attempts_capped_at_the_time_left() -> None:
+    # horizons past the cap become one attempt at the cap, in the first one's place, with the most SCA steps
+    assert _capped([(9, 1), (10, 1), (11, 2), (12, 3)], 10) == [(9, 1), (10, 3)]
+    assert _capped([(10, 1), (11, 2), (12, 3)], 20) == [(10, 1), (11, 2), (12, 3)]
+    assert _capped([(4, 1), (5, 2)], 1) == [(1, 2)]
+
+
+@pytest.mark.slow
+def test_a_warm_replan_short_of_data_never_plans_past_the_time_left(reference: Mission) -> None:
+    planner = make_planner("cfc-sca-fast", reference)
+    req = PlanRequest.initial(reference, oracle=True)
+    plan = planner.plan(req)
+    assert plan.usable, plan.detail
+    t = 5.0
+    left_s = plan.trajectory.duration_s - t + 1.0  # one second past the plan's own arrival
+    # four times the data: not collectable, so the replan stretches its horizon, and the least short attempt flies
+    warm = replace(
+        req, start=plan.trajectory.sample(t), t0_s=t, remaining_bits=req.remaining_bits * 4.0, max_duration_s=left_s
+    )
+    new = planner.replan(warm, plan)
+    assert new.status is SolveStatus.IMPROVED, new.detail
+    assert new.trajectory.duration_s <= left_s + 1e-9
+    bad = [v for v in violations(mission_dict(REFERENCE), new.to_json(reference)) if "start" not in v]
+    assert [v for v in bad if not v.startswith("node")] == []
+    # with the time, the same replan stretches past it: the cap is what holds it
+    stretched = planner.replan(replace(warm, max_duration_s=600.0), plan)
+    assert stretched.trajectory.duration_s > left_s + 1.0
 
 
 @pytest.mark.slow

@@ -780,7 +780,12 @@ class CfcScaPlanner:
         # interval after it, and measured from there each replan would push the arrival back (by about a second a
         # replan on 2 s intervals replanned every second; hard-five-nodes ended 315 m short of the end at the limit)
         arrival_s = previous.target_arrival_s
-        keep = max(1, intervals_for(max(arrival_s - req.t0_s, 0.0), self.mission, cfg))
+        # no horizon past the time the flight has left: the limit ends the mission there, and a plan stretched past
+        # it spreads its collection over time the flight does not have (random-1-0076's warm replans, short of
+        # data, stretched 10 % a replan from 236 to 426 s against 274 s left, and it timed out 13 % short of n5)
+        cap = _within_time_left(req, cfg)
+        wanted = max(1, intervals_for(max(arrival_s - req.t0_s, 0.0), self.mission, cfg))
+        keep = min(wanted, cap)
         self._warm_count += 1
         # keep the arrival; now and then (see SHORTEN_EVERY) a replan first tries one interval less (the arrival
         # may move earlier); one more interval with two SCA steps if keeping it does not verify, then WARM_STRETCH
@@ -791,7 +796,8 @@ class CfcScaPlanner:
         stats: dict = {"iterations": 0, "probes": [], "grid_slots": cfg.interval_slots}
         att: _Attempt | None = None
         path, k = previous.initial_path_m, previous.paper_slots
-        for active, steps in [*earlier, (keep, 1), (keep + 1, 2), (longer, 3)]:  # (intervals, × warm_iterations)
+        # (intervals, × warm_iterations)
+        for active, steps in _capped([*earlier, (keep, 1), (keep + 1, 2), (longer, 3)], cap):
             att = _counted(
                 stats,
                 cfg,
@@ -803,7 +809,7 @@ class CfcScaPlanner:
                 self._next_earlier = self._warm_count + self._earlier_gap
             if att.feasible:
                 plan = self._result(req, att, SolveStatus.FEASIBLE, t_start, stats, path, k, "warm")
-                return replace(plan, kept_arrival_s=arrival_s) if active == keep else plan
+                return replace(plan, kept_arrival_s=arrival_s) if active == keep == wanted else plan
         assert att is not None
         improved = self._improved(req, previous, stats, t_start, path, k, "warm")
         if improved is not None:
@@ -948,6 +954,21 @@ def _longest(req: PlanRequest, cfg: ScaConfig) -> int:
     n = intervals_for(req.max_duration_s, req.mission, cfg)
     below = [size for size in ladder_sizes(n) if size <= n]
     return below[-1] if below and below[-1] >= (1.0 - LONGEST_SLACK) * n else n
+
+
+def _within_time_left(req: PlanRequest, cfg: ScaConfig) -> int:
+    """The most whole intervals of grid ``cfg`` that end within the time the flight has left (at least one)."""
+    return max(1, math.floor(req.max_duration_s / (cfg.interval_slots * req.mission.planner.slot_s) + 1e-9))
+
+
+def _capped(attempts: list[tuple[int, int]], cap: int) -> list[tuple[int, int]]:
+    """A warm replan's attempts (intervals, SCA steps) with their horizons capped at ``cap``; attempts that the cap
+    makes the same horizon become one, in the first one's place, with the most steps of them."""
+    out: dict[int, int] = {}
+    for active, steps in attempts:
+        n = min(active, cap)
+        out[n] = max(out.get(n, 0), steps)
+    return list(out.items())
 
 
 def _uncertain(req: PlanRequest) -> bool:
