@@ -198,8 +198,8 @@ def check_report(out: Path, summary: dict, scratch: Path) -> dict:
     return rebuilt
 
 
-def wait_mission_time(out: Path, mission_time_s: float, timeout_s: float = 400.0, name: str = "reference") -> bool:
-    """Block until the companion's Zenoh status says the mission has run ``mission_time_s``."""
+def wait_status(out: Path, until, timeout_s: float = 400.0, name: str = "reference") -> bool:
+    """Block until one of the companion's Zenoh status messages (a dict) satisfies ``until``; False on timeout."""
     import zenoh
 
     from companion.model import bus
@@ -212,18 +212,24 @@ def wait_mission_time(out: Path, mission_time_s: float, timeout_s: float = 400.0
         return False
     port = json.loads(cfg.read_text())["listen"]["endpoints"][0].rsplit(":", 1)[1]
     session = zenoh.open(bus.config(bus.Role.PEER, endpoint=f"tcp/127.0.0.1:{port}"))
-    latest: list[float] = [0.0]
+    seen = threading.Event()
 
     def on(sample) -> None:
-        status = json.loads(sample.payload.to_bytes())
-        if status.get("phase") == "fly":
-            latest[0] = max(latest[0], float(status.get("mission_time_s") or 0.0))
+        if until(json.loads(sample.payload.to_bytes())):
+            seen.set()
 
     sub = session.declare_subscriber(f"corridor/{name}/uav/*/status", on)
     try:
-        while latest[0] < mission_time_s and time.monotonic() < end:
-            time.sleep(0.1)
-        return latest[0] >= mission_time_s
+        return seen.wait(max(0.0, end - time.monotonic()))
     finally:
         sub.undeclare()
         session.close()
+
+
+def wait_mission_time(out: Path, mission_time_s: float, timeout_s: float = 400.0, name: str = "reference") -> bool:
+    """Block until the companion's Zenoh status says the mission has run ``mission_time_s``."""
+
+    def flown(status: dict) -> bool:
+        return status.get("phase") == "fly" and float(status.get("mission_time_s") or 0.0) >= mission_time_s
+
+    return wait_status(out, flown, timeout_s, name)

@@ -420,16 +420,8 @@ def test_the_first_plan_is_not_held_forever_by_tracks_that_never_settle(monkeypa
     from companion.flight import ingest as flight_ingest
     from companion.flight import loop as flight_loop
 
-    events: list[str] = []
-    sink = flight_loop.FlightLoop.sink
-
-    def spy_sink(self, what, **values):
-        if what == "event":
-            events.append(values["text"])
-        return sink(self, what, **values)
-
+    events = _events(monkeypatch)
     monkeypatch.setattr(flight_ingest.Ingest, "velocity_sigma_m_s", lambda self: math.inf)
-    monkeypatch.setattr(flight_loop.FlightLoop, "sink", spy_sink)
     requests = _requests(monkeypatch)
     mission = reference()
     s = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC).summary
@@ -438,3 +430,107 @@ def test_the_first_plan_is_not_held_forever_by_tracks_that_never_settle(monkeypa
     wait_s = flight_loop.LoopConfig().first_plan_max_wait_s
     assert len(asked) == 1 and asked[0] >= wait_s
     assert any(e.startswith(f"first plan asked after {wait_s:.0f} s") for e in events), events
+
+
+class Climb:
+    """The in-process link to an autopilot that lets the climb down: it switches to its own landing (a failsafe)
+    once ``land_at_m`` high, climbs at ``climb_m_s``, or never arms; the loop's land commands are counted."""
+
+    def __init__(self, inner, land_at_m: float | None = None, climb_m_s: float | None = None, arms: bool = True):
+        self.inner, self.land_at_m, self.arms = inner, land_at_m, arms
+        self.landed_by_autopilot_s: float | None = None
+        self.land_commands = self.setpoints = 0
+        if climb_m_s is not None:
+            inner.ap.params["MPC_TKO_SPEED"] = climb_m_s
+
+    def __getattr__(self, name: str):  # url, telemetry, acks, connected, the other commands
+        return getattr(self.inner, name)
+
+    def poll(self, now_s: float) -> None:
+        ap = self.inner.ap
+        high = self.land_at_m is not None and ap.state.position_m[2] > self.land_at_m
+        if high and self.landed_by_autopilot_s is None:
+            ap.land()
+            self.landed_by_autopilot_s = now_s
+        self.inner.poll(now_s)
+
+    def arm(self) -> None:
+        if self.arms:
+            self.inner.arm()
+
+    def land(self) -> None:
+        self.land_commands += 1
+        self.inner.land()
+
+    def setpoint(self, *args, **kwargs) -> None:
+        self.setpoints += 1
+        self.inner.setpoint(*args, **kwargs)
+
+
+def _events(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    from companion.flight import loop as flight_loop
+
+    events: list[str] = []
+    sink = flight_loop.FlightLoop.sink
+
+    def spy_sink(self, what, **values):
+        if what == "event":
+            events.append(values["text"])
+        return sink(self, what, **values)
+
+    monkeypatch.setattr(flight_loop.FlightLoop, "sink", spy_sink)
+    return events
+
+
+def _fly_climb(**climb):
+    """(the run, its link)"""
+    mission = reference()
+    links: list[Climb] = []
+
+    def wrap(link):
+        links.append(Climb(link, **climb))
+        return links[0]
+
+    run = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC, wrap_link=wrap)
+    return run, links[0]
+
+
+def test_an_autopilot_landing_during_the_climb_ends_the_mission(monkeypatch: pytest.MonkeyPatch) -> None:
+    """PX4's failsafe (a sensor timeout) switches to AUTO.LAND 10 m up: the mission ends at once as a failed
+    takeoff naming the mode, with no setpoint streamed and no landing of its own commanded over the autopilot's."""
+    events = _events(monkeypatch)
+    run, link = _fly_climb(land_at_m=10.0)
+    s = run.summary
+    assert link.landed_by_autopilot_s is not None
+    assert s["exit"] == "takeoff failed" and not s["completed"]
+    assert s["virtual_time_s"] - link.landed_by_autopilot_s < 1.0  # at its next telemetry, not at a timeout
+    (failed,) = [e for e in events if e.startswith("takeoff failed")]
+    assert "AUTO.LAND" in failed, events
+    assert link.setpoints == 0 and link.land_commands == 0 and run.series["t"].size == 0  # the mission never began
+
+
+def test_a_climb_that_never_reaches_the_start_altitude_ends_the_mission(monkeypatch: pytest.MonkeyPatch) -> None:
+    """At 0.1 m/s the climb to 60 m would take 600 s: after takeoff_timeout_s the mission ends (takeoff failed) with
+    the vehicle's height in the reason, not in a wait as long as the autopilot's patience."""
+    from companion.flight.loop import LoopConfig
+
+    events = _events(monkeypatch)
+    run, link = _fly_climb(climb_m_s=0.1)
+    s = run.summary
+    timeout_s = LoopConfig().takeoff_timeout_s
+    assert s["exit"] == "takeoff failed" and not s["completed"]
+    (failed,) = [e for e in events if e.startswith("takeoff failed")]
+    assert f"below 60 m after {timeout_s:g} s" in failed, events
+    height_m = float(failed.split("(")[1].split(" m")[0])
+    assert 0.5 * 0.1 * timeout_s < height_m < 0.1 * timeout_s + 2.0  # it was climbing, slowly, all along
+    assert link.setpoints == 0 and run.series["t"].size == 0
+
+
+def test_an_autopilot_that_never_arms_ends_the_mission(monkeypatch: pytest.MonkeyPatch) -> None:
+    from companion.flight.loop import LoopConfig
+
+    events = _events(monkeypatch)
+    run, _ = _fly_climb(arms=False)
+    s = run.summary
+    assert s["exit"] == "arming refused" and not s["completed"]
+    assert any(e.startswith(f"not armed after {LoopConfig().arm_timeout_s:g} s") for e in events), events

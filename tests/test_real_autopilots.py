@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import MISSIONS
-from flights import MAX_GAP_MS, check_flight, run_sitl, truth_rows, wait_mission_time
+from flights import MAX_GAP_MS, check_flight, run_sitl, truth_rows, wait_mission_time, wait_status
 
 from companion import autopilot_sitl
 from companion.flight.autopilots import AutopilotKind
@@ -177,5 +177,61 @@ def test_companion_kill_on_the_real_autopilot(kind: str, tmp_path: Path) -> None
     armed = np.array([r["armed"] for r in rows], dtype=int)
     assert np.count_nonzero(np.diff(armed) == 1) <= 1  # armed once
     # the parameters changed by the first companion are restored by the second, to their values before it
+    limits = summary["autopilot_limits"]
+    assert limits["restored"] and not limits["not_restored"]
+
+
+INSTANCE |= {"land": 8}
+#: The autopilot's landing mode, as its telemetry (truth.jsonl) names it.
+LAND_MODE = {"px4": "AUTO.LAND", "ardupilot": "LAND"}
+
+
+def land_during_the_climb(kind: str, out: Path, at_m: float = 10.0) -> None:
+    """Once the companion's status shows the climb ``at_m`` up, switch the autopilot to its landing from a second,
+    ground-station link, as its own failsafe would (PX4: NAV_LAND to its GCS port, as system instance + 1;
+    ArduCopter: mode LAND on SERIAL2)."""
+    from pymavlink import mavutil
+
+    def climbing(status: dict) -> bool:
+        return status.get("phase") == "takeoff" and (status.get("position_m") or [0.0, 0.0, 0.0])[2] > at_m
+
+    assert wait_status(out, climbing, timeout_s=300.0)
+    instance = INSTANCE["land"]
+    if kind == "px4":
+        gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{18570 + instance}", source_system=255)
+        target, command, params = instance + 1, mavutil.mavlink.MAV_CMD_NAV_LAND, [0.0] * 7
+    else:
+        gcs = mavutil.mavlink_connection(f"tcp:127.0.0.1:{5763 + 10 * instance}", source_system=255)
+        target, command = 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE
+        params = [float(mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), 9.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # LAND
+    try:
+        for _ in range(5):  # UDP: said a few times (the mode is idempotent)
+            gcs.mav.command_long_send(target, 1, command, 0, *params)
+            time.sleep(0.5)
+    finally:
+        gcs.close()
+    (out / "land.json").write_text(json.dumps({"sent_wall_s": time.time()}))
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_an_autopilot_landing_during_the_climb_ends_the_mission(kind: str, tmp_path: Path) -> None:
+    """The autopilot switches to its landing 10 m into the climb (PX4's sensor-timeout failsafe did so in CI): the
+    companion ends the mission as a failed takeoff that names the mode, lets the autopilot land, never takes the
+    vehicle back, and restores its parameters on the ground."""
+    out = tmp_path / kind
+    code, stdout = fly(kind, out, "land", during=lambda o: land_during_the_climb(kind, o))
+    assert code != 0, stdout
+    assert (out / "land.json").exists(), stdout + log_of(out)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["exit"] == "takeoff failed" and not summary["completed"], summary["exit"]
+    failed = [line for line in log_of(out).splitlines() if "takeoff failed: the autopilot switched to" in line]
+    assert failed and LAND_MODE[kind] in failed[0], log_of(out)
+    rows = truth_rows(out)
+    armed = [r for r in rows if r["armed"]]
+    first_land = next(k for k, r in enumerate(armed) if r["mode"] == LAND_MODE[kind])
+    assert all(r["mode"] == LAND_MODE[kind] for r in armed[first_land:])  # its landing, not taken back
+    # the climb to 60 m was not carried on (ArduCopter, climbing at 5 m/s, brakes by 27 m after the switch at 10 m)
+    assert max(r["position_m"][2] for r in rows) < 45.0
+    assert not rows[-1]["armed"] and rows[-1]["position_m"][2] < 1.0  # landed and disarmed, and the log ends there
     limits = summary["autopilot_limits"]
     assert limits["restored"] and not limits["not_restored"]

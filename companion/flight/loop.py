@@ -64,6 +64,8 @@ class ExitReason(enum.Enum):
     LINK_LOST = "link lost"
     ABORTED = "aborted by operator"
     PLANNING_FAILED = "planning failed"
+    ARMING_REFUSED = "arming refused"
+    TAKEOFF_FAILED = "takeoff failed"
 
 
 class Phase(enum.Enum):
@@ -99,6 +101,10 @@ class LoopConfig:
     ``settle_m`` and ``settle_m_s`` of rest there, a new plan starts from it. With no position from the
     autopilot for ``blind_after_s``, setpoints and plans stop until positions return, then it recovers. A
     mode change with the stream and link intact is the operator's: no recovery.
+    Not armed ``arm_timeout_s`` after the first arm command, the mission ends (arming refused). Not at the start
+    altitude ``takeoff_timeout_s`` after arming, or with the autopilot in its landing or return mode during the
+    climb (its failsafe), the mission ends (takeoff failed) and the vehicle lands: the autopilot's own landing
+    or return is flown as it is, not overridden.
     """
 
     setpoint_hz: float = 30.0
@@ -126,6 +132,8 @@ class LoopConfig:
     settle_m: float = 3.0
     settle_m_s: float = 1.0
     max_recoveries: int = 5
+    arm_timeout_s: float = 120.0
+    takeoff_timeout_s: float = 120.0
 
     def __post_init__(self) -> None:
         for name in (
@@ -137,6 +145,8 @@ class LoopConfig:
             "cold_retry_s",
             "max_lead_s",
             "status_hz",
+            "arm_timeout_s",
+            "takeoff_timeout_s",
         ):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"LoopConfig.{name} must be positive")
@@ -290,6 +300,9 @@ class FlightLoop:
         self.infeasible: str | None = None  # the planner's evidence, when it showed the mission cannot be done
         self._hold_m: np.ndarray | None = None
         self._end_reason: ExitReason | None = None
+        # the modes in which the landing phase lets the autopilot fly: its own landing, and its return when it
+        # chose that itself during the climb (see _takeoff_failed)
+        self._autopilot_lands: tuple[FlightMode, ...] = (FlightMode.LAND,)
         self._last_report_s = -math.inf
         self._request_report_s = -math.inf
         self._last_setpoint: tuple[np.ndarray, np.ndarray, float] | None = None
@@ -707,6 +720,9 @@ class FlightLoop:
         if self.phase is Phase.ARM:
             if t.armed:
                 self._set_phase(Phase.TAKEOFF, now)
+            elif since > self.cfg.arm_timeout_s:
+                self.sink("event", text=f"not armed after {self.cfg.arm_timeout_s:g} s: the mission ends", level="WARN")
+                self._finish(ExitReason.ARMING_REFUSED, now)
             elif self._retry(now):
                 self.link.arm()
         elif self.phase is Phase.TAKEOFF:
@@ -714,6 +730,12 @@ class FlightLoop:
             if t.position_m is not None and t.position_m[2] >= u.start_m[2] - 1.0:
                 self._hold_m = np.array([t.position_m[0], t.position_m[1], u.start_m[2]])
                 self._set_phase(Phase.PRESTREAM, now)
+            elif (why := self._takeoff_failed(since)) is not None:
+                self.sink("event", text=f"takeoff failed: {why}; the mission ends", level="WARN")
+                if t.mode is FlightMode.RETURN:  # its own choice: not overridden by a landing where it is
+                    self._autopilot_lands = (FlightMode.LAND, FlightMode.RETURN)
+                self._end_reason = ExitReason.TAKEOFF_FAILED
+                self._set_phase(Phase.LAND, now)
             elif self.link.acks.get(TAKEOFF_CMD) != ACCEPTED and self._retry(now):
                 self.link.takeoff(u.start_m[2])
         elif self.phase is Phase.PRESTREAM:
@@ -768,8 +790,23 @@ class FlightLoop:
         elif self.phase is Phase.LAND:
             if not t.armed and (t.on_ground or t.landed == 0):  # landed and disarmed itself
                 self._finish(self._end_reason or ExitReason.COMPLETED, now)
-            elif t.mode is not FlightMode.LAND and self._retry(now):
+            elif t.mode not in self._autopilot_lands and self._retry(now):
                 self.link.land()
+
+    def _takeoff_failed(self, since_s: float) -> str | None:
+        """Why the climb will not reach the start altitude (the autopilot took over, or it is too slow), or None.
+
+        An autopilot that switches to its landing or return mode during the climb (PX4's failsafe on a
+        sensor timeout, an operator) is not fought: the mission ends and the loop waits for it to land.
+        ``since_s``: seconds in the takeoff phase.
+        """
+        t = self.link.telemetry
+        if t.mode in (FlightMode.LAND, FlightMode.RETURN) and self.link.acks.get(TAKEOFF_CMD) == ACCEPTED:
+            return f"the autopilot switched to {t.mode_name} during the climb (its failsafe, or an operator)"
+        if since_s > self.cfg.takeoff_timeout_s:
+            z_m = f"{t.position_m[2]:.1f} m" if t.position_m is not None else "no position"
+            return f"below {self.mission.uav.start_m[2]:g} m after {self.cfg.takeoff_timeout_s:g} s ({z_m})"
+        return None
 
     def _watch_telemetry(self, now: float) -> None:
         """Flying blind (no position for ``blind_after_s``: the link is down or the autopilot silent), setpoints stop;
