@@ -433,11 +433,19 @@ def test_the_first_plan_is_not_held_forever_by_tracks_that_never_settle(monkeypa
 
 
 class Climb:
-    """The in-process link to an autopilot that lets the climb down: it switches to its own landing (a failsafe)
-    once ``land_at_m`` high, climbs at ``climb_m_s``, or never arms; the loop's land commands are counted."""
+    """The in-process link to an autopilot that lets the start down: it switches to its own landing (a failsafe)
+    once ``land_at_m`` high, climbs at ``climb_m_s``, never arms, or never enters its external mode (Offboard);
+    the loop's land commands and setpoints are counted."""
 
-    def __init__(self, inner, land_at_m: float | None = None, climb_m_s: float | None = None, arms: bool = True):
-        self.inner, self.land_at_m, self.arms = inner, land_at_m, arms
+    def __init__(
+        self,
+        inner,
+        land_at_m: float | None = None,
+        climb_m_s: float | None = None,
+        arms: bool = True,
+        external: bool = True,
+    ):
+        self.inner, self.land_at_m, self.arms, self.external = inner, land_at_m, arms, external
         self.landed_by_autopilot_s: float | None = None
         self.land_commands = self.setpoints = 0
         if climb_m_s is not None:
@@ -457,6 +465,10 @@ class Climb:
     def arm(self) -> None:
         if self.arms:
             self.inner.arm()
+
+    def offboard(self) -> None:
+        if self.external:
+            self.inner.offboard()
 
     def land(self) -> None:
         self.land_commands += 1
@@ -534,3 +546,18 @@ def test_an_autopilot_that_never_arms_ends_the_mission(monkeypatch: pytest.Monke
     s = run.summary
     assert s["exit"] == "arming refused" and not s["completed"]
     assert any(e.startswith(f"not armed after {LoopConfig().arm_timeout_s:g} s") for e in events), events
+
+
+def test_an_autopilot_that_refuses_its_external_mode_ends_the_mission(monkeypatch: pytest.MonkeyPatch) -> None:
+    """PX4 refuses Offboard (no position estimate): after external_timeout_s of asking, the mission ends, naming
+    the mode the autopilot stayed in, rather than hovering at the start altitude for as long as the battery lasts."""
+    from companion.flight.loop import LoopConfig
+
+    events = _events(monkeypatch)
+    run, link = _fly_climb(external=False)
+    s = run.summary
+    assert s["exit"] == "external mode refused" and not s["completed"] and run.series["t"].size == 0
+    timeout_s = LoopConfig().external_timeout_s
+    (refused,) = [e for e in events if e.startswith("the autopilot stayed in")]
+    assert "AUTO.LOITER" in refused and f"for {timeout_s:g} s" in refused, events
+    assert link.setpoints > 20 * timeout_s  # the pre-stream ran on all the while: the refusal was not for want of it

@@ -66,6 +66,7 @@ class ExitReason(enum.Enum):
     PLANNING_FAILED = "planning failed"
     ARMING_REFUSED = "arming refused"
     TAKEOFF_FAILED = "takeoff failed"
+    EXTERNAL_REFUSED = "external mode refused"
 
 
 class Phase(enum.Enum):
@@ -104,7 +105,9 @@ class LoopConfig:
     Not armed ``arm_timeout_s`` after the first arm command, the mission ends (arming refused). Not at the start
     altitude ``takeoff_timeout_s`` after arming, or with the autopilot in its landing or return mode during the
     climb (its failsafe), the mission ends (takeoff failed) and the vehicle lands: the autopilot's own landing
-    or return is flown as it is, not overridden.
+    or return is flown as it is, not overridden. Not in the external mode ``external_timeout_s`` after the
+    pre-stream (PX4 refuses Offboard without a position estimate), the mission ends (external mode refused): hold
+    and land.
     """
 
     setpoint_hz: float = 30.0
@@ -134,6 +137,7 @@ class LoopConfig:
     max_recoveries: int = 5
     arm_timeout_s: float = 120.0
     takeoff_timeout_s: float = 120.0
+    external_timeout_s: float = 30.0
 
     def __post_init__(self) -> None:
         for name in (
@@ -147,6 +151,7 @@ class LoopConfig:
             "status_hz",
             "arm_timeout_s",
             "takeoff_timeout_s",
+            "external_timeout_s",
         ):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"LoopConfig.{name} must be positive")
@@ -748,6 +753,15 @@ class FlightLoop:
             self._maybe_first(now)
             if t.in_offboard:
                 self._set_phase(Phase.FLY, now)
+            elif since > self.cfg.external_timeout_s:
+                self.sink(
+                    "event",
+                    text=f"the autopilot stayed in {t.mode_name}, not in its external mode, for "
+                    f"{self.cfg.external_timeout_s:g} s: the mission ends",
+                    level="WARN",
+                )
+                self._end_reason = ExitReason.EXTERNAL_REFUSED
+                self._set_phase(Phase.HOLD, now)
             elif self._retry(now):
                 self.link.offboard()
         elif self.phase is Phase.FLY:
