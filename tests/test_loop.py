@@ -14,11 +14,12 @@ import pytest
 from conftest import MISSIONS
 
 from companion.flight.executor import DeterministicLatency, Latency, RequestKind, ThreadedExecutor, VirtualExecutor
+from companion.flight.loop import LoopConfig
 from companion.model.mission import Mission
 from companion.planning.plan import Plan
 from companion.planning.planners import Planner, make_planner
 from companion.planning.scene import PlanRequest
-from sim.evaluation.evaluate import fly
+from sim.evaluation.evaluate import Run, fly
 from sim.px4.vehicle import VehicleParams
 
 pytestmark = pytest.mark.slow
@@ -444,7 +445,7 @@ class Climb:
         climb_m_s: float | None = None,
         arms: bool = True,
         external: bool = True,
-    ):
+    ) -> None:
         self.inner, self.land_at_m, self.arms, self.external = inner, land_at_m, arms, external
         self.landed_by_autopilot_s: float | None = None
         self.land_commands = self.setpoints = 0
@@ -494,8 +495,8 @@ def _events(monkeypatch: pytest.MonkeyPatch) -> list[str]:
     return events
 
 
-def _fly_climb(**climb):
-    """(the run, its link)"""
+def _fly_climb(**climb) -> tuple[Run, Climb]:
+    """The reference mission flown through a :class:`Climb` link made with ``climb``: the run and the link."""
     mission = reference()
     links: list[Climb] = []
 
@@ -524,8 +525,6 @@ def test_an_autopilot_landing_during_the_climb_ends_the_mission(monkeypatch: pyt
 def test_a_climb_that_never_reaches_the_start_altitude_ends_the_mission(monkeypatch: pytest.MonkeyPatch) -> None:
     """At 0.1 m/s the climb to 60 m would take 600 s: after takeoff_timeout_s the mission ends (takeoff failed) with
     the vehicle's height in the reason, not in a wait as long as the autopilot's patience."""
-    from companion.flight.loop import LoopConfig
-
     events = _events(monkeypatch)
     run, link = _fly_climb(climb_m_s=0.1)
     s = run.summary
@@ -539,8 +538,6 @@ def test_a_climb_that_never_reaches_the_start_altitude_ends_the_mission(monkeypa
 
 
 def test_an_autopilot_that_never_arms_ends_the_mission(monkeypatch: pytest.MonkeyPatch) -> None:
-    from companion.flight.loop import LoopConfig
-
     events = _events(monkeypatch)
     run, _ = _fly_climb(arms=False)
     s = run.summary
@@ -551,8 +548,6 @@ def test_an_autopilot_that_never_arms_ends_the_mission(monkeypatch: pytest.Monke
 def test_an_autopilot_that_refuses_its_external_mode_ends_the_mission(monkeypatch: pytest.MonkeyPatch) -> None:
     """PX4 refuses Offboard (no position estimate): after external_timeout_s of asking, the mission ends, naming
     the mode the autopilot stayed in, rather than hovering at the start altitude for as long as the battery lasts."""
-    from companion.flight.loop import LoopConfig
-
     events = _events(monkeypatch)
     run, link = _fly_climb(external=False)
     s = run.summary

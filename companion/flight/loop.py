@@ -306,7 +306,7 @@ class FlightLoop:
         self._hold_m: np.ndarray | None = None
         self._end_reason: ExitReason | None = None
         # the modes in which the landing phase lets the autopilot fly: its own landing, and its return when it
-        # chose that itself during the climb (see _takeoff_failed)
+        # chose that itself during the climb (set where the takeoff phase ends on _takeoff_failed)
         self._autopilot_lands: tuple[FlightMode, ...] = (FlightMode.LAND,)
         self._last_report_s = -math.inf
         self._request_report_s = -math.inf
