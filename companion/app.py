@@ -19,7 +19,7 @@ from companion.flight import journal, limits
 from companion.flight.autopilots import AutopilotKind
 from companion.flight.ingest import Inbox, Ingest
 from companion.flight.link import VehicleLink
-from companion.flight.loop import ExitReason, FlightLoop, LoopConfig, Resume
+from companion.flight.loop import EVENT_LOG_LEVELS, ExitReason, FlightLoop, LoopConfig, Resume
 from companion.flight.recording import JAMMER_COLOR, MIN_FREE_BYTES, PLAN_COLOR, Recorder, node_color
 from companion.model import bus
 from companion.model.faults import FaultSpec
@@ -89,7 +89,7 @@ class Sink:
         if what == "event":
             level = v.get("level", "INFO")
             self.rec.event(v["text"], level)
-            log.log(logging.WARNING if level == "WARN" else logging.INFO, "%s", v["text"])
+            log.log(EVENT_LOG_LEVELS.get(level, logging.INFO), "%s", v["text"])
         elif what == "series":
             self.rec.scalar(v["name"], v["value"])
         elif what == "plan":

@@ -434,9 +434,10 @@ def test_the_first_plan_is_not_held_forever_by_tracks_that_never_settle(monkeypa
 
 
 class Climb:
-    """The in-process link to an autopilot that lets the start down: it switches to its own landing (a failsafe)
-    once ``land_at_m`` high, climbs at ``climb_m_s``, never arms, or never enters its external mode (Offboard);
-    the loop's land commands and setpoints are counted."""
+    """The in-process link to an autopilot that lets the start or the end down: it switches to its own landing
+    (a failsafe) once ``land_at_m`` high, climbs at ``climb_m_s``, never arms, never enters its external mode
+    (Offboard), ignores the hold (and stays in Offboard without a stream), or ignores the landing; the loop's
+    hold and land commands and setpoints are counted, with the times of the first of each."""
 
     def __init__(
         self,
@@ -445,12 +446,20 @@ class Climb:
         climb_m_s: float | None = None,
         arms: bool = True,
         external: bool = True,
+        holds: bool = True,
+        lands: bool = True,
     ) -> None:
         self.inner, self.land_at_m, self.arms, self.external = inner, land_at_m, arms, external
+        self.holds, self.lands = holds, lands
         self.landed_by_autopilot_s: float | None = None
-        self.land_commands = self.setpoints = 0
+        self.first_land_command_s: float | None = None
+        self.first_hold_command_s: float | None = None
+        self.land_commands = self.hold_commands = self.setpoints = 0
+        self.now_s = 0.0
         if climb_m_s is not None:
             inner.ap.params["MPC_TKO_SPEED"] = climb_m_s
+        if not holds:  # no offboard-loss failsafe either: it hovers in Offboard at the last setpoint
+            inner.ap.params["COM_OF_LOSS_T"] = 1e9
 
     def __getattr__(self, name: str):  # url, telemetry, acks, connected, the other commands
         return getattr(self.inner, name)
@@ -461,6 +470,7 @@ class Climb:
         if high and self.landed_by_autopilot_s is None:
             ap.land()
             self.landed_by_autopilot_s = now_s
+        self.now_s = now_s
         self.inner.poll(now_s)
 
     def arm(self) -> None:
@@ -471,9 +481,19 @@ class Climb:
         if self.external:
             self.inner.offboard()
 
+    def hold(self) -> None:
+        self.hold_commands += 1
+        if self.first_hold_command_s is None:
+            self.first_hold_command_s = self.now_s
+        if self.holds:
+            self.inner.hold()
+
     def land(self) -> None:
         self.land_commands += 1
-        self.inner.land()
+        if self.first_land_command_s is None:
+            self.first_land_command_s = self.now_s
+        if self.lands:
+            self.inner.land()
 
     def setpoint(self, *args, **kwargs) -> None:
         self.setpoints += 1
@@ -495,8 +515,9 @@ def _events(monkeypatch: pytest.MonkeyPatch) -> list[str]:
     return events
 
 
-def _fly_climb(**climb) -> tuple[Run, Climb]:
-    """The reference mission flown through a :class:`Climb` link made with ``climb``: the run and the link."""
+def _fly_climb(fly_options: dict | None = None, **climb) -> tuple[Run, Climb]:
+    """The reference mission flown through a :class:`Climb` link made with ``climb`` (and ``fly_options`` to
+    :func:`fly`): the run and the link."""
     mission = reference()
     links: list[Climb] = []
 
@@ -504,7 +525,9 @@ def _fly_climb(**climb) -> tuple[Run, Climb]:
         links.append(Climb(link, **climb))
         return links[0]
 
-    run = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC, wrap_link=wrap)
+    run = fly(
+        mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC, wrap_link=wrap, **(fly_options or {})
+    )
     return run, links[0]
 
 
@@ -556,3 +579,43 @@ def test_an_autopilot_that_refuses_its_external_mode_ends_the_mission(monkeypatc
     (refused,) = [e for e in events if e.startswith("the autopilot stayed in")]
     assert "AUTO.LOITER" in refused and f"for {timeout_s:g} s" in refused, events
     assert link.setpoints > 20 * timeout_s  # the pre-stream ran on all the while: the refusal was not for want of it
+
+
+def _end_of(events: list[str], reason: str) -> None:
+    assert f"exit: {reason}" in events, events
+
+
+def test_an_autopilot_that_ignores_the_hold_is_landed(monkeypatch: pytest.MonkeyPatch) -> None:
+    """At the end of the mission the autopilot ignores the hold and stays in Offboard: hold_timeout_s after the
+    mission ended the loop commands the landing, the vehicle lands and disarms, and the mission's own ending
+    (completed) is the exit, not the refusal."""
+    events = _events(monkeypatch)
+    run, link = _fly_climb({"through_landing": True}, holds=False)
+    s = run.summary
+    assert s["exit"] == "completed" and s["completed"]
+    hold_s = LoopConfig().hold_timeout_s
+    (refused,) = [e for e in events if e.startswith("the autopilot stayed in")]
+    assert "OFFBOARD" in refused and "hold mode" in refused and f"for {hold_s:g} s" in refused, events
+    assert link.hold_commands >= hold_s - 1  # asked once a second all the while
+    assert link.first_land_command_s is not None and link.first_hold_command_s is not None
+    assert hold_s <= link.first_land_command_s - link.first_hold_command_s < hold_s + 2.0
+    assert not link.inner.ap.armed and not link.inner.ap.in_air  # landed and disarmed where it was
+
+
+def test_an_autopilot_that_never_lands_ends_the_loop(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The autopilot holds but ignores every landing command: land_timeout_s into the landing phase the loop
+    exits as landing not confirmed, with the vehicle's mode, height and the mission's own ending in the event,
+    rather than wait as long as the battery lasts. The vehicle is still armed in the air."""
+    events = _events(monkeypatch)
+    config = LoopConfig(land_timeout_s=60.0)
+    run, link = _fly_climb({"through_landing": True, "config": config}, lands=False)
+    s = run.summary
+    assert s["exit"] == "landing not confirmed" and not s["completed"]
+    (still,) = [e for e in events if e.startswith("still armed")]
+    assert "after the landing began (AUTO.LOITER" in still and "the mission: completed" in still, events
+    height_m = float(still.split(", ")[1].split(" m up")[0])
+    assert abs(height_m - link.inner.ap.state.position_m[2]) < 1.0
+    assert link.first_land_command_s is not None and link.land_commands >= 50  # asked once a second
+    assert 59.9 <= s["virtual_time_s"] - link.first_land_command_s < 62.0
+    assert link.inner.ap.armed and link.inner.ap.in_air
+    _end_of(events, "landing not confirmed")

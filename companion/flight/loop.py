@@ -67,6 +67,7 @@ class ExitReason(enum.Enum):
     ARMING_REFUSED = "arming refused"
     TAKEOFF_FAILED = "takeoff failed"
     EXTERNAL_REFUSED = "external mode refused"
+    LANDING_UNCONFIRMED = "landing not confirmed"
 
 
 class Phase(enum.Enum):
@@ -107,7 +108,9 @@ class LoopConfig:
     climb (its failsafe), the mission ends (takeoff failed) and the vehicle lands: the autopilot's own landing
     or return is flown as it is, not overridden. Not in the external mode ``external_timeout_s`` after the
     pre-stream (PX4 refuses Offboard without a position estimate), the mission ends (external mode refused): hold
-    and land.
+    and land. At the end, not in the hold mode ``hold_timeout_s`` after asking for it, the loop commands the
+    landing where the vehicle is; still armed ``land_timeout_s`` after the landing phase began, the loop ends
+    (landing not confirmed) and leaves the vehicle to the operator rather than wait for as long as the battery lasts.
     """
 
     setpoint_hz: float = 30.0
@@ -138,6 +141,8 @@ class LoopConfig:
     arm_timeout_s: float = 120.0
     takeoff_timeout_s: float = 120.0
     external_timeout_s: float = 30.0
+    hold_timeout_s: float = 15.0
+    land_timeout_s: float = 600.0
 
     def __post_init__(self) -> None:
         for name in (
@@ -152,6 +157,8 @@ class LoopConfig:
             "arm_timeout_s",
             "takeoff_timeout_s",
             "external_timeout_s",
+            "hold_timeout_s",
+            "land_timeout_s",
         ):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"LoopConfig.{name} must be positive")
@@ -195,9 +202,13 @@ class Sink(Protocol):
     def __call__(self, what: str, **values: Any) -> None: ...
 
 
+#: The logging level of an event's ``level`` (the loop's events are "INFO", "WARN" or "ERROR").
+EVENT_LOG_LEVELS = {"WARN": logging.WARNING, "ERROR": logging.ERROR}
+
+
 def _no_sink(what: str, **values: Any) -> None:
     if what == "event":
-        log.log(logging.WARNING if values.get("level") == "WARN" else logging.DEBUG, "%s", values["text"])
+        log.log(EVENT_LOG_LEVELS.get(values.get("level", ""), logging.DEBUG), "%s", values["text"])
 
 
 @dataclass
@@ -799,11 +810,29 @@ class FlightLoop:
         elif self.phase is Phase.HOLD:
             if t.in_hold:
                 self._set_phase(Phase.LAND, now)
+            elif since > self.cfg.hold_timeout_s:
+                self.sink(
+                    "event",
+                    text=f"the autopilot stayed in {t.mode_name}, not in its hold mode, for "
+                    f"{self.cfg.hold_timeout_s:g} s: landing where it is",
+                    level="WARN",
+                )
+                self._set_phase(Phase.LAND, now)
             elif self._retry(now):
                 self.link.hold()
         elif self.phase is Phase.LAND:
             if not t.armed and (t.on_ground or t.landed == 0):  # landed and disarmed itself
                 self._finish(self._end_reason or ExitReason.COMPLETED, now)
+            elif since > self.cfg.land_timeout_s:
+                ended = (self._end_reason or ExitReason.COMPLETED).value
+                z_m = f"{t.position_m[2]:.1f} m up" if t.position_m is not None else "no position"
+                self.sink(
+                    "event",
+                    text=f"still armed {self.cfg.land_timeout_s:g} s after the landing began ({t.mode_name}, {z_m}; "
+                    f"the mission: {ended}): the operator has the vehicle",
+                    level="ERROR",
+                )
+                self._finish(ExitReason.LANDING_UNCONFIRMED, now)
             elif t.mode not in self._autopilot_lands and self._retry(now):
                 self.link.land()
 

@@ -132,13 +132,18 @@ def fly(
     vehicle: VehicleParams | None = None,
     wrap_planner: Callable[[Planner], Planner] | None = None,
     wrap_link: Callable[[InProcessVehicle], Any] | None = None,
+    config: LoopConfig | None = None,
+    through_landing: bool = False,
 ) -> Run:
     """Fly one mission with one planner and one seed on the virtual clock.
 
     ``latency`` and ``rule``: when plans reach the loop (see
     :class:`~companion.flight.executor.VirtualExecutor`). ``vehicle`` changes the
     simulated airframe (e.g. a wind); ``wrap_planner`` wraps the planner and
-    ``wrap_link`` the vehicle link (fault injection in tests).
+    ``wrap_link`` the vehicle link (fault injection in tests). ``config``: the
+    loop's (its ``time_limit_s`` is replaced by ``time_limit_s``). The flight
+    stops when the mission ends; with ``through_landing`` it goes on through the
+    loop's hold and landing until the loop exits, as the companion's does.
     """
     wall0 = time.perf_counter()
     mission = replace(mission, seed=int(seed))
@@ -150,13 +155,14 @@ def fly(
     if wrap_planner is not None:
         planner = wrap_planner(planner)
     inbox, ingest = Inbox(mission.name), Ingest(mission)
+    cfg = replace(config or LoopConfig(), time_limit_s=time_limit_s)
     loop = FlightLoop(
         mission,
         planner,
         link,
         ingest,
         inbox.drain,
-        config=LoopConfig(time_limit_s=time_limit_s),
+        config=cfg,
         clock=lambda: t,
         truth_epoch_s=0.0,
         executor=VirtualExecutor(planner, latency, rule or DeterministicLatency()),
@@ -176,7 +182,9 @@ def fly(
     radio = feed.radio
     rows: dict[str, list] = {k: [] for k in ("t", "p", "v", "bits", "rate")}
     deadline = time_limit_s + 120.0  # take-off and landing on top of the loop's own limit
-    while loop.exit is None and not loop.mission_over and t < deadline:
+    if through_landing:
+        deadline += cfg.arm_timeout_s + cfg.takeoff_timeout_s + cfg.hold_timeout_s + cfg.land_timeout_s
+    while loop.exit is None and (through_landing or not loop.mission_over) and t < deadline:
         if step % LOOP_EVERY == 0:
             loop.tick(t)
         step += 1
