@@ -18,7 +18,8 @@ from conftest import MISSIONS, ROOT, default_sigint
 
 from companion.model.mission import Mission, MotionKind, Prediction
 from sim.campaigns import campaign, montecarlo
-from sim.campaigns.screen import screen
+from sim.campaigns import screen as screen_module
+from sim.campaigns.screen import SHARE_CERTAIN, best_rates_bps, screen, time_sharing_share
 from sim.missionfile import dumps
 
 
@@ -118,6 +119,71 @@ def test_the_screen_labels_infeasible_missions_and_passes_the_reference() -> Non
     data["uav"]["max_speed_m_s"] = 2.0  # 1 km at 2 m/s: the lower bound alone exceeds the limit
     slow = screen(Mission.from_dict(data), 300.0)
     assert isinstance(slow, str) and "lower bound" in slow
+
+
+def _two_far_nodes(fraction: float) -> dict:
+    """The reference mission (as a dict) with two static nodes 1.3 km apart at the geofence's north corners and a
+    static jammer between them (without it either node's rate clears r_min across the map), each node with
+    ``fraction`` of what hovering at its best position for 300 s would collect."""
+    data = tomllib.loads((MISSIONS / "reference.toml").read_text())
+    data["jammers"] = [
+        {"id": "j1", "position_m": [500.0, 850.0, 0.0], "power_mw": 1000.0, "motion": {"kind": "static"}}
+    ]
+    data["nodes"] = [
+        {
+            "id": f"n{i + 1}",
+            "position_m": [x, 850.0, 0.0],
+            "power_mw": 100.0,
+            "data_bits": 1.0,
+            "motion": {"kind": "static"},
+        }
+        for i, x in enumerate((-150.0, 1150.0))
+    ]
+    probe = Mission.from_dict(data)
+    _, best = best_rates_bps(probe, 300.0)
+    r_min = probe.radio.min_rate_bps
+    for i, node in enumerate(data["nodes"]):
+        node["data_bits"] = fraction * float(np.sum(np.where(best[:, i] >= r_min, best[:, i], 0.0)))
+    return data
+
+
+def test_the_time_sharing_bound_labels_nodes_one_uav_cannot_serve_together() -> None:
+    """Each node alone could be collected by hovering over it for 70 % of the limit, which the per-node test
+    passes; one UAV cannot hover over both, 1.3 km apart: the time-sharing bound says so, naming the weights. Either
+    node alone, or both at 30 % each, passes."""
+    data = _two_far_nodes(0.7)
+    both = Mission.from_dict(data)
+    share, mu = time_sharing_share(both, 300.0)
+    assert share < SHARE_CERTAIN and mu == pytest.approx([0.5, 0.5], abs=0.15)
+    verdict = screen(both, 300.0)
+    assert isinstance(verdict, str) and verdict.startswith("one UAV cannot serve every node"), verdict
+    assert "n1 0." in verdict and "n2 0." in verdict
+    for node in data["nodes"]:
+        single = Mission.from_dict({**data, "nodes": [node]})
+        share_one, _ = time_sharing_share(single, 300.0)
+        # alone it has the whole bandwidth (B/N), twice the rate: at most twice hovering's 1/0.7, less the flight there
+        assert 1.0 < share_one <= 2.0 / 0.7 + 1e-6
+        assert screen(single, 300.0) is True
+    shared = Mission.from_dict(_two_far_nodes(0.3))
+    share_ok, _ = time_sharing_share(shared, 300.0)
+    assert share_ok > 1.0 and screen(shared, 300.0) is True
+
+
+def test_verdicts_of_another_screen_version_are_screened_again(tmp_path: Path) -> None:
+    """A campaign folder screened by an earlier screen (the flat screen.json before versions, or another version)
+    is screened again on resuming; the current version's verdicts are kept as they are."""
+    path = MISSIONS / "reference.toml"
+    missions = [(path, Mission.from_file(path))]
+    (tmp_path / "screen.json").write_text(json.dumps({"reference": "stale"}))
+    assert campaign.screened(tmp_path, missions) == {"reference": True}
+    kept = json.loads((tmp_path / "screen.json").read_text())
+    assert kept == {"version": screen_module.VERSION, "verdicts": {"reference": True}}
+    kept["verdicts"]["reference"] = "kept"
+    (tmp_path / "screen.json").write_text(json.dumps(kept))
+    assert campaign.screened(tmp_path, missions) == {"reference": "kept"}
+    kept["version"] = screen_module.VERSION - 1
+    (tmp_path / "screen.json").write_text(json.dumps(kept))
+    assert campaign.screened(tmp_path, missions) == {"reference": True}
 
 
 @pytest.mark.slow

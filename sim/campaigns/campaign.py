@@ -4,7 +4,7 @@ Layout of ``DIR``:
 
 - ``missions/<name>.toml``: every drawn mission (:mod:`sim.campaigns.montecarlo`), re-flyable alone
   with ``corridor eval DIR/missions/<name>.toml``;
-- ``screen.json``: the feasibility screen's verdict per mission (:mod:`sim.campaigns.screen`);
+- ``screen.json``: the feasibility screen's verdict per mission and the screen's version (:mod:`sim.campaigns.screen`);
 - ``runs/<name>--<planner>.json``: each flight's row, written as it ends, so an
   interrupted campaign resumes without flying it again;
 - ``results.json``: the evaluator's format (``{"mission", "latency", "runs": [...]}``),
@@ -67,13 +67,19 @@ def draw_missions(out: Path, n: int, seed: int) -> list[tuple[Path, Mission]]:
 
 
 def screened(out: Path, missions: list[tuple[Path, Mission]]) -> dict[str, bool | str]:
-    """The screen's verdict per mission name, kept in ``out/screen.json``."""
+    """The screen's verdict per mission name, kept in ``out/screen.json`` with the screen's version
+    (:data:`screen.VERSION`): verdicts of another version (or of the flat file before versions) are screened again."""
     path = out / "screen.json"
-    known: dict[str, bool | str] = json.loads(path.read_text()) if path.exists() else {}
+    kept = json.loads(path.read_text()) if path.exists() else {}
+    known: dict[str, bool | str] = {}
+    if kept.get("version") == screen.VERSION:
+        known = dict(kept["verdicts"])
+    elif kept:
+        log.info("%s: verdicts of another screen version; screening again", path)
     for _, mission in missions:
         if mission.name not in known:
             known[mission.name] = screen.screen(mission, TIME_LIMIT_S)
-    path.write_text(json.dumps(known, indent=1) + "\n")
+    path.write_text(json.dumps({"version": screen.VERSION, "verdicts": known}, indent=1) + "\n")
     return known
 
 
