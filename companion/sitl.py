@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import signal
 import socket
 import subprocess
@@ -43,14 +44,24 @@ def free_port(kind: int = socket.SOCK_DGRAM) -> int:
         return int(s.getsockname()[1])
 
 
+def _write_whole(path: Path, text: str, mode: int = 0o644) -> None:
+    """Write ``text`` aside (created with permissions ``mode``) and rename it into place, so that whoever watches
+    for the file (a test's observer, another process of the flight) never reads it half written."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(text)
+    tmp.replace(path)
+
+
 def _zenoh_files(out: Path, port: int, peer_port: int | None = None) -> tuple[Path, Path]:
     """The hub's config (listening on ``port``) and the peers' (connecting to ``peer_port``, default ``port``)."""
     common = {"mode": "peer", "scouting": {"multicast": {"enabled": False}}}
     hub = out / "zenoh-hub.json5"
     peer = out / "zenoh-peer.json5"
-    hub.write_text(json.dumps({**common, "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]}}, indent=1))
+    _write_whole(hub, json.dumps({**common, "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]}}, indent=1))
     connect = {"endpoints": [f"tcp/127.0.0.1:{peer_port or port}"], "timeout_ms": -1, "retry": bus.RECONNECT}
-    peer.write_text(json.dumps({**common, "listen": {"endpoints": []}, "connect": connect}, indent=1))
+    _write_whole(peer, json.dumps({**common, "listen": {"endpoints": []}, "connect": connect}, indent=1))
     return hub, peer
 
 
@@ -68,8 +79,7 @@ def secure_zenoh_files(out: Path, shipped: Path, port: int, peer_port: int | Non
         if "dictionary_file" in auth:
             auth["dictionary_file"] = str((shipped / auth["dictionary_file"]).resolve())
         path = out / f"zenoh-{name}.json5"
-        path.write_text(json.dumps(cfg, indent=1))
-        path.chmod(0o600)  # it holds a password
+        _write_whole(path, json.dumps(cfg, indent=1), mode=0o600)  # it holds a password
         written.append(path)
     return written[0], written[1], written[2]
 
@@ -343,7 +353,7 @@ def run(
     summary, companion = score(mission, out / "truth.jsonl", out, autopilot)
     if faults:
         summary["faults"] = _fault_report(schedule, relays, companion, summary)
-    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    _write_whole(out / "summary.json", json.dumps(summary, indent=1) + "\n")
     print(f"corridor sitl: {outcome(summary)}; wrote {out / 'summary.json'}", flush=True)
     return 0 if summary["completed"] else 1
 
