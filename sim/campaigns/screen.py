@@ -67,31 +67,34 @@ def _offsets() -> np.ndarray:
     return np.concatenate(rings)
 
 
+def _at_floor(mission: Mission, xy_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate UAV positions: horizontal points (P, 2) m ENU clipped into the geofence and put at the altitude
+    floor, (P, 3) m, and whether each is outside every obstacle's safety cylinder (P,)."""
+    (x0, y0), (x1, y1) = mission.uav.geofence_m
+    z, safe = mission.uav.min_alt_m, mission.planner.safe_distance_m
+    w = np.column_stack([np.clip(xy_m[:, 0], x0, x1), np.clip(xy_m[:, 1], y0, y1), np.full(len(xy_m), z)])
+    ok = np.ones(len(w), dtype=bool)
+    for ob in mission.obstacles:
+        inside = np.hypot(w[:, 0] - ob.center_m[0], w[:, 1] - ob.center_m[1]) < ob.radius_m + safe
+        ok &= ~(inside & (z < ob.height_m + safe))
+    return w, ok
+
+
 def best_rates_bps(mission: Mission, time_limit_s: float) -> tuple[np.ndarray, np.ndarray]:
     """(T,) mission times (s) and (T, N) the best expected rate of each node at them (bit/s)."""
     world = World(mission)
     channel = Channel.from_mission(mission)
     t = np.arange(0.0, time_limit_s + 1e-9, STEP_S)
     offsets = _offsets()
-    (x0, y0), (x1, y1) = mission.uav.geofence_m
-    z = mission.uav.min_alt_m
-    safe = mission.planner.safe_distance_m
     jam_power_w = np.array([j.power_mw * 1e-3 for j in mission.jammers])
     best = np.zeros((t.size, len(mission.nodes)))
     for k, tk in enumerate(t):
         nodes, jams = world.node_positions_m(tk), world.jammer_positions_m(tk)
         for i, node in enumerate(mission.nodes):
-            xy = nodes[i, :2] + offsets
-            xy[:, 0] = np.clip(xy[:, 0], x0, x1)
-            xy[:, 1] = np.clip(xy[:, 1], y0, y1)
-            ok = np.ones(len(xy), dtype=bool)
-            for ob in mission.obstacles:
-                inside = np.hypot(xy[:, 0] - ob.center_m[0], xy[:, 1] - ob.center_m[1]) < ob.radius_m + safe
-                ok &= ~(inside & (z < ob.height_m + safe))
+            w, ok = _at_floor(mission, nodes[i, :2] + offsets)
             if not ok.any():
                 continue
-            uav = np.column_stack([xy[ok], np.full(int(ok.sum()), z)])
-            rate = expected_rate_bps(channel, uav, nodes[i], node.power_mw * 1e-3, jams, jam_power_w)
+            rate = expected_rate_bps(channel, w[ok], nodes[i], node.power_mw * 1e-3, jams, jam_power_w)
             best[k, i] = float(rate.max())
     return t, best
 
@@ -141,7 +144,7 @@ def counted_rates(mission: Mission, time_limit_s: float) -> np.ndarray:
         -1, 2
     )
     near = _near_offsets()
-    z, safe, reach_m = u.min_alt_m, mission.planner.safe_distance_m, u.max_speed_m_s
+    reach_m = u.max_speed_m_s
     start, end = np.asarray(u.start_m, dtype=float), np.asarray(u.end_m, dtype=float)
     jam_power_w = np.array([j.power_mw * 1e-3 for j in mission.jammers])
     data = np.array([n.data_bits for n in mission.nodes])
@@ -151,16 +154,10 @@ def counted_rates(mission: Mission, time_limit_s: float) -> np.ndarray:
     out = np.zeros((t.size, grid.shape[0] + n_nodes * near.shape[0], n_nodes))
     for k, tk in enumerate(t):
         nodes, jams = world.node_positions_m(tk), world.jammer_positions_m(tk)
-        xy = np.concatenate([grid] + [nodes[i, :2] + near for i in range(n_nodes)])
-        xy[:, 0] = np.clip(xy[:, 0], x0, x1)
-        xy[:, 1] = np.clip(xy[:, 1], y0, y1)
-        w = np.column_stack([xy, np.full(len(xy), z)])
-        ok = (np.linalg.norm(w - start, axis=1) <= reach_m * tk) & (
+        w, ok = _at_floor(mission, np.concatenate([grid] + [nodes[i, :2] + near for i in range(n_nodes)]))
+        ok &= (np.linalg.norm(w - start, axis=1) <= reach_m * tk) & (
             np.linalg.norm(w - end, axis=1) <= reach_m * (time_limit_s - tk)
         )
-        for ob in mission.obstacles:
-            inside = np.hypot(w[:, 0] - ob.center_m[0], w[:, 1] - ob.center_m[1]) < ob.radius_m + safe
-            ok &= ~(inside & (z < ob.height_m + safe))
         if not ok.any():
             continue
         for i, node in enumerate(mission.nodes):
