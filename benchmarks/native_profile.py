@@ -157,7 +157,7 @@ _PYSPY_CALLS = {
     "warm replans": ("w_fast", ("replan",)),
     "DWA replans": ("w_dwa", ("replan",)),
     "cold plan (second start)": ("w_second_start", ("plan",)),
-    "build (second start)": ("w_second_start", ("prepare", "prepare_replans")),
+    "build (second start)": ("w_second_start", ("prepare", "build_deferred", "prepare_replans")),
     "paper's grid cold plan": ("w_paper", ("plan",)),
     "evaluator flight": ("w_evaluator", None),
 }

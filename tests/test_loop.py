@@ -9,6 +9,7 @@ from __future__ import annotations
 import itertools
 import math
 import time
+from dataclasses import replace
 
 import pytest
 from conftest import MISSIONS
@@ -16,6 +17,7 @@ from conftest import MISSIONS
 from companion.flight.executor import DeterministicLatency, Latency, RequestKind, ThreadedExecutor, VirtualExecutor
 from companion.flight.loop import LoopConfig
 from companion.model.mission import Mission
+from companion.planning import sca
 from companion.planning.plan import Plan
 from companion.planning.planners import Planner, make_planner
 from companion.planning.scene import PlanRequest
@@ -113,6 +115,104 @@ def test_a_measured_latency_is_not_charged_the_time_the_solve_waited_for_a_core(
         results[off_s] = (result.latency_s, wall_s)
     latency_s, wall_s = results[2.0]
     assert wall_s >= 2.0 and latency_s < wall_s - 1.5  # the 2 s off the CPU are not the flight's
+
+
+def _own_reference() -> Mission:
+    """The reference mission with a build of its own: 0.01 m more safe distance (part of what a build is keyed
+    by), so the builds of planner threads of earlier tests in this process, stopped but perhaps still in a build,
+    cannot land among its sizes."""
+    mission = reference()
+    return replace(mission, planner=replace(mission.planner, safe_distance_m=mission.planner.safe_distance_m + 0.01))
+
+
+def _ladder_below(mission: Mission, planner, req: PlanRequest) -> tuple[list[int], list[int]]:
+    """The reference first plan's grid: the ladder sizes below its search's lower end, and those from it up to
+    its plan's (50 intervals of 1 s)."""
+    cfg = planner.cold_grid(req)
+    sizes = sca.ladder_sizes(50)
+    lowest = sca.ladder_size(math.floor(45.79 / (cfg.interval_slots * mission.planner.slot_s)) - 1)
+    return [n for n in sizes if n < lowest], [n for n in sizes if n >= lowest]
+
+
+def test_the_replan_ladder_is_built_between_requests_and_a_request_waits_for_one_build() -> None:
+    mission = _own_reference()
+    req = PlanRequest.initial(mission, oracle=True)
+    for latency in (Latency.MEASURED, Latency.DETERMINISTIC):
+        sca.forget_built()  # as a new process starts
+        planner = make_planner("cfc-sca-fast", mission)
+        cfg = planner.cold_grid(req)
+        below, above = _ladder_below(mission, planner, req)
+        assert below and above == [50]
+        ex = VirtualExecutor(planner, latency)
+        ex.start(req, 0.0)  # the build before flight: no size below the search's lower end
+        assert [n for n in below + above if sca.is_built(mission, n, cfg)] == above
+        ex.submit(RequestKind.FIRST, req, None, 0.0)
+        ready_s = ex.next_ready_s()
+        assert ready_s is not None
+        (first,) = ex.collect(ready_s)
+        assert first.plan is not None and first.plan.usable
+        assert not any(sca.is_built(mission, n, cfg) for n in below)  # nor during the first plan
+        # a warm replan asked just after the first plan's solve ended waits for the one build begun by then,
+        # the largest size deferred (measured); the fixed rule charges the builds nothing, so all of them are done
+        ex.submit(RequestKind.WARM, req, first.plan, ready_s + 1e-3)
+        (warm,) = ex.collect(ex.next_ready_s())
+        assert warm.plan is not None
+        built = [n for n in below if sca.is_built(mission, n, cfg)]
+        if latency is Latency.MEASURED:
+            assert built == [below[-1]]
+            assert warm.latency_s > warm.plan.solve_time_s + 0.01
+        else:
+            assert built == below
+            assert warm.latency_s == pytest.approx(DeterministicLatency().warm_s)
+        # one asked long after: the rest were built in the gap, and it waits for none
+        later_s = ready_s + 100.0
+        ex.submit(RequestKind.WARM, req, first.plan, later_s)
+        (last,) = ex.collect(ex.next_ready_s())
+        assert all(sca.is_built(mission, n, cfg) for n in below)
+        if latency is Latency.MEASURED:
+            assert last.plan is not None and last.latency_s <= last.plan.solve_time_s + 0.05
+        else:
+            assert last.latency_s == pytest.approx(DeterministicLatency().warm_s)
+
+
+def test_what_the_build_before_flight_defers_is_built_before_a_first_plan_asked_later() -> None:
+    mission = _own_reference()
+    req = PlanRequest.initial(mission, oracle=True)
+    sca.forget_built()
+    planner = make_planner("cfc-sca-fast", mission)
+    cfg = planner.cold_grid(req)
+    below, above = _ladder_below(mission, planner, req)
+    ex = VirtualExecutor(planner, Latency.MEASURED)
+    ex.start(req, 0.0)
+    upper = [n for n in sca.ladder_sizes(100) if n > above[-1]][:1]  # the search's upper end: 67 intervals
+    assert not any(sca.is_built(mission, n, cfg) for n in below + upper)  # deferred
+    ex.submit(RequestKind.FIRST, req, None, 60.0)  # asked a minute after the start: every deferred build is done
+    (first,) = ex.collect(ex.next_ready_s())
+    assert all(sca.is_built(mission, n, cfg) for n in below + upper)
+    assert first.plan is not None and first.plan.usable
+    assert first.latency_s <= first.plan.solve_time_s + 0.05  # it waited for none of them
+
+
+def test_the_threaded_worker_builds_the_replan_ladder_after_the_first_plan() -> None:
+    mission = _own_reference()
+    req = PlanRequest.initial(mission, oracle=True)
+    sca.forget_built()
+    planner = make_planner("cfc-sca-fast", mission)
+    cfg = planner.cold_grid(req)
+    below, _ = _ladder_below(mission, planner, req)
+    ex = ThreadedExecutor(planner)
+    ex.start(req, time.time())
+    ex.submit(RequestKind.FIRST, req, None, time.time())
+    results: list = []
+    deadline = time.time() + 120.0
+    while not results and time.time() < deadline:
+        results += ex.collect(time.time())
+        time.sleep(0.01)
+    assert results and results[0].plan is not None and results[0].plan.usable
+    while not all(sca.is_built(mission, n, cfg) for n in below) and time.time() < deadline:
+        time.sleep(0.05)
+    ex.stop()
+    assert all(sca.is_built(mission, n, cfg) for n in below)
 
 
 def test_planner_bugs_do_not_end_the_flight() -> None:

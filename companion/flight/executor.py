@@ -105,12 +105,24 @@ def _solve(planner: Planner, kind: RequestKind, req: PlanRequest, previous: Plan
             plan = cold_replan(planner, req, previous)
         else:
             plan = planner.plan(req)
-        if kind is RequestKind.FIRST and plan.usable and hasattr(planner, "prepare_replans"):
-            planner.prepare_replans(plan)
+        if kind is RequestKind.FIRST and plan.usable and hasattr(planner, "defer_replans"):
+            planner.defer_replans(plan)  # built between requests (see _build_deferred)
         return plan, ""
     except Exception as exc:  # the worker must survive any planner bug
         log.exception("planner %s raised on a %s request", getattr(planner, "name", "?"), kind.value)
         return None, f"{type(exc).__name__}: {exc}"
+
+
+def _build_deferred(planner: Planner) -> bool:
+    """One build the planner deferred to its idle time (``build_deferred``); False when there is none. An exception
+    is logged and the deferred builds are dropped: a size still missing is built when a replan first needs it."""
+    if not hasattr(planner, "build_deferred"):
+        return False
+    try:
+        return bool(planner.build_deferred())
+    except Exception:
+        log.exception("planner %s failed a deferred build; sizes are built on first use", getattr(planner, "name", "?"))
+        return False
 
 
 def _prepare(planner: Planner, req: PlanRequest | None) -> None:
@@ -134,6 +146,7 @@ class ThreadedExecutor:
         self._busy = threading.Event()
         self._errors = 0
         self._prepare_req: PlanRequest | None = None
+        self._stopping = threading.Event()
 
     @property
     def busy(self) -> bool:
@@ -165,10 +178,12 @@ class ThreadedExecutor:
                 return out
 
     def stop(self) -> None:
+        self._stopping.set()  # no build begins after this (one in progress ends: CasADi's cannot be cut short)
         self._requests.put(None)
 
     def _run(self) -> None:
         _prepare(self.planner, self._prepare_req)
+        self._idle_builds()
         while True:
             job = self._requests.get()
             if job is None:
@@ -181,6 +196,13 @@ class ThreadedExecutor:
             self._results.put(PlanResult(kind, req, plan, done - submitted, submitted, error))
             if self._requests.empty():
                 self._busy.clear()
+            self._idle_builds()
+
+    def _idle_builds(self) -> None:
+        """The planner's idle time: one deferred build at a time while no request waits (one that comes
+        meanwhile waits for the build in progress, a fraction of a second on the reference mission)."""
+        while self._requests.empty() and not self._stopping.is_set() and _build_deferred(self.planner):
+            pass
 
 
 class VirtualExecutor:
@@ -203,6 +225,7 @@ class VirtualExecutor:
         self.rule = rule
         self._pending: list[tuple[float, PlanResult]] = []
         self._errors = 0
+        self._free_s: float | None = None  # when the planner, on the loop's clock, finished its last solve
 
     @property
     def busy(self) -> bool:
@@ -213,15 +236,35 @@ class VirtualExecutor:
         return self._errors
 
     def start(self, prepare: PlanRequest | None, now_s: float) -> None:
+        # the worker thread prepares from the loop's start (ThreadedExecutor): a request that comes before it is
+        # done waits for it. Measured as a solve is; the deterministic rule charges it nothing
+        wall0, cpu0 = time.perf_counter(), time.process_time()
         _prepare(self.planner, prepare)
+        spent_s = min(time.perf_counter() - wall0, time.process_time() - cpu0)
+        self._free_s = now_s + (spent_s if self.latency is Latency.MEASURED else 0.0)
 
     def submit(self, kind: RequestKind, req: PlanRequest, previous: Plan | None, now_s: float) -> None:
+        # what the worker thread builds between requests (ThreadedExecutor): the deferred builds that begin
+        # before ``now_s``, one after another from the end of the last solve or of the preparation; the request
+        # waits for the one in progress. Measured as solves are; the deterministic rule charges them nothing
+        start_s = now_s
+        if self._free_s is not None:
+            free_s = self._free_s
+            while free_s < now_s:
+                wall0, cpu0 = time.perf_counter(), time.process_time()
+                if not _build_deferred(self.planner):
+                    break
+                if self.latency is Latency.MEASURED:
+                    free_s += min(time.perf_counter() - wall0, time.process_time() - cpu0)
+            start_s = max(now_s, free_s)
         wall0, cpu0 = time.perf_counter(), time.process_time()
         plan, error = _solve(self.planner, kind, req, previous)
         wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
         if error:
             self._errors += 1
-        latency = min(wall, cpu) if self.latency is Latency.MEASURED else self.rule(kind)
+        solve_s = min(wall, cpu) if self.latency is Latency.MEASURED else self.rule(kind)
+        latency = start_s - now_s + solve_s
+        self._free_s = now_s + latency
         self._pending = [(now_s + latency, PlanResult(kind, req, plan, latency, now_s, error))]
 
     def collect(self, now_s: float) -> list[PlanResult]:

@@ -41,6 +41,7 @@ from companion.planning.sca import (
     Subproblem,
     SubSolution,
     intervals_for,
+    is_built,
     ladder_size,
     ladder_sizes,
     subproblem,
@@ -176,6 +177,7 @@ class CfcScaPlanner:
         self._sigmas = mission.planner.uncertainty_sigmas  # the margin of the plan being made (see _plan)
         self._solved_sizes: set[tuple[ScaConfig, int]] = set()  # what the search being made solved (see _bisect)
         self._tolerance = 0.0  # the bisection's bracket, × its horizon, of the search being made (see _plan_at)
+        self._deferred: list[tuple[ScaConfig, int]] = []  # sizes to build when the planner is idle (build_deferred)
 
     # ---------------------------------------------------------------- helpers
     def problem(self, config: ScaConfig, intervals: int) -> ConvexSubproblem:
@@ -201,14 +203,18 @@ class CfcScaPlanner:
         return self.coarse
 
     def prepare(self, req: PlanRequest) -> float:
-        """Build the subproblem a cold plan from ``req`` needs; returns the seconds spent.
+        """Build the subproblems a cold plan from ``req`` needs; returns the seconds spent.
 
-        The initial path's K (the paper's) or, when shorter, the direct seed's: the
-        upper end of the search. From a start at rest also the kinematic limit, the
-        search's seed, and every ladder size up to a little beyond its duration, which the seed's probes,
-        the search near it and the replans along its plan use; otherwise, or when
-        the seed is no shorter, every size up to the upper end. Building is pure
-        computation but takes seconds, so the companion does it before flight.
+        From a start at rest the kinematic limit, the search's seed, and every ladder
+        size from the search's lower end (the remaining lower bound) to a little
+        beyond the limit's duration, which the seed's probes and the search near it
+        use; otherwise every size from the lower end to the upper end of the search
+        (the initial path's K, the paper's, or the direct seed's when shorter).
+        Building is pure computation but takes seconds, so the companion does it
+        before flight. The rest is deferred to the planner's idle time
+        (:meth:`build_deferred`), largest first: the upper end, where a search that
+        finds nothing near the fastest path starts, then the sizes below the lower
+        end, which only replans near the end of a flight use.
         """
         t0 = time.perf_counter()
         path = self.initial(req)
@@ -216,29 +222,58 @@ class CfcScaPlanner:
         top = n_hi = self._upper_end(req, path, cfg)
         direct = None if self.fixed_horizon else self._direct_seed(req, cfg)
         # where a search that finds nothing near the fastest path starts: the shorter seed (see _seeded_search)
-        self.problem(cfg, min(n_hi, direct[0]) if direct is not None else n_hi)
+        upper = ladder_size(min(n_hi, direct[0]) if direct is not None else n_hi)
+        later = [upper]
         if _at_rest(req) and not self.fixed_horizon:  # the seed of the search from a start at rest (seconds of IPOPT)
             limit = kinematic_limit(self.mission, req.start.position_m)
-            # the seed's probes, the search below it and the first horizon above it (see _kinematic_seed and
-            # _gallop); the sizes of the horizons beyond are built only if the search gets there
-            top = min(top, math.ceil((intervals_for(limit.time_s, self.mission, cfg) + 1) * GALLOP[0]))
-        # every ladder size up to there: the probes and the replans use them, and building one costs more than a
-        # solve (built here, before flight, they are off the first plan's critical path)
-        for size in ladder_sizes(top):
-            self.problem(cfg, size)
+            # the seed's two probes and the search below them (see _kinematic_seed); the first horizon above
+            # them (see _gallop) is deferred, and the sizes of the horizons beyond are built only if the search
+            # gets there
+            seed = intervals_for(limit.time_s, self.mission, cfg) + 1
+            top = min(top, seed)
+            later.append(ladder_size(min(n_hi, math.ceil(seed * GALLOP[0]))))
+        # every ladder size from the lowest a probe can ask for up to there: building one costs more than a solve
+        # (built here, before flight, they are off the first plan's critical path)
+        lowest = ladder_size(max(1, _lowest(req, cfg)))
+        sizes = ladder_sizes(top)
+        for size in sizes:
+            if size >= lowest:
+                self.problem(cfg, size)
+        self._defer(cfg, [*later, *(size for size in sizes if size < lowest)])
         return time.perf_counter() - t0
 
     def prepare_replans(self, plan: Plan) -> float:
-        """Build every ladder size the replans along ``plan`` can ask for; returns the seconds.
-
-        Building one costs far more than a solve, so the companion does this
-        before flight (the first plan is known by then).
-        """
+        """Build every ladder size the replans along ``plan`` can ask for (what :meth:`defer_replans` defers, and
+        what :meth:`prepare` deferred) now; returns the seconds."""
         t0 = time.perf_counter()
-        cfg = self.grid_of(plan)
-        for size in ladder_sizes(intervals_for(plan.trajectory.duration_s, self.mission, cfg)):
-            self.problem(cfg, size)
+        self.defer_replans(plan)
+        while self.build_deferred():
+            pass
         return time.perf_counter() - t0
+
+    def defer_replans(self, plan: Plan) -> None:
+        """Defer the build of every ladder size the replans along ``plan`` can ask for (see
+        :meth:`build_deferred`): the replans shrink through them from the plan's size down, one every few
+        seconds of flight, so the companion builds them while its planner would otherwise wait."""
+        cfg = self.grid_of(plan)
+        self._defer(cfg, ladder_sizes(intervals_for(plan.trajectory.duration_s, self.mission, cfg)))
+
+    def _defer(self, cfg: ScaConfig, sizes: list[int]) -> None:
+        known = set(self._deferred)
+        self._deferred.extend((cfg, size) for size in sizes if (cfg, size) not in known)
+        # the largest first: the replans reach the smaller sizes later
+        self._deferred.sort(key=lambda item: -item[1])
+
+    def build_deferred(self) -> bool:
+        """Build the largest deferred size not built yet; False when none is left. One build is a fraction of
+        a second on the reference mission (seconds on a five-node one); the executor calls this between
+        requests, and a request that comes meanwhile waits for the one build."""
+        while self._deferred:
+            cfg, size = self._deferred.pop(0)
+            if not is_built(self.mission, size, cfg):
+                self.problem(cfg, size)
+                return True
+        return False
 
     def _subproblem(self, req: PlanRequest, prob: ConvexSubproblem, active: int, ref: np.ndarray) -> Subproblem:
         t = req.t0_s + prob.point_times_s()
@@ -675,13 +710,12 @@ class CfcScaPlanner:
         t_start = time.perf_counter()
         self._solved_sizes = set()
         self._tolerance = 0.0 if refine else COLD_REPLAN_TOLERANCE
-        dt = self.mission.planner.slot_s
         path = self.initial(req)
         cfg = self.cold_grid(req, path)
         paper_slots = path.slots
         stats: dict = {"iterations": 0, "probes": [], "grid_slots": cfg.interval_slots}
         n_hi = self._upper_end(req, path, cfg)
-        n_lo = max(0, math.floor(remaining_lower_bound_s(req) / (cfg.interval_slots * dt)) - 1)
+        n_lo = _lowest(req, cfg)
         seeded = None if self.fixed_horizon else self._kinematic_seed(req, cfg, n_hi, stats)
         if self.fixed_horizon:  # §3–4 of the paper: the SCA at the initial path's K
             att = _counted(
@@ -888,6 +922,11 @@ def _counted(stats: dict, cfg: ScaConfig, active: int, att: _Attempt) -> _Attemp
     if att.reason.startswith("data short") and (closest is None or att.shortfall_bits < closest.shortfall_bits):
         stats["closest"] = att
     return att
+
+
+def _lowest(req: PlanRequest, cfg: ScaConfig) -> int:
+    """The search's lower end in intervals of ``cfg``: one below the remaining lower bound (no probe goes lower)."""
+    return max(0, math.floor(remaining_lower_bound_s(req) / (cfg.interval_slots * req.mission.planner.slot_s)) - 1)
 
 
 def _cheap_fallback(intervals: int) -> bool:

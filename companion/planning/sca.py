@@ -595,17 +595,8 @@ def subproblem(mission: Mission, intervals: int, config: ScaConfig) -> ConvexSub
     settings — not positions, powers, motion, the tracker or the uncertainty
     margin, which are parameters.
     """
-    size = ladder_size(intervals)
-    pl = mission.planner  # not its tracker or uncertainty margin: those change parameters, not the build
-    shape = (
-        mission.uav,
-        mission.radio,
-        (pl.slot_s, pl.replan_period_s, pl.safe_distance_m),
-        mission.obstacles,
-        len(mission.nodes),
-        len(mission.jammers),
-    )
-    key = (shape, config, size)
+    key = _key(mission, intervals, config)
+    shape, _, size = key
     if key not in _BUILT:
         kept = list(dict.fromkeys(k[0] for k in _BUILT))  # the shapes built, in the order first built
         if shape not in kept and len(kept) >= KEEP_MISSIONS:
@@ -617,6 +608,25 @@ def subproblem(mission: Mission, intervals: int, config: ScaConfig) -> ConvexSub
         log.debug("built a subproblem of %d × %d slots in %.3f s", size, config.interval_slots, prob.build_time_s)
         _BUILT[key] = prob
     return _BUILT[key]
+
+
+def is_built(mission: Mission, intervals: int, config: ScaConfig) -> bool:
+    """Whether the subproblem serving ``intervals`` is built in this process (see :func:`subproblem`)."""
+    return _key(mission, intervals, config) in _BUILT
+
+
+def _key(mission: Mission, intervals: int, config: ScaConfig) -> tuple:
+    """What a build depends on (see :func:`subproblem`): the mission's shape, the SCA settings and the size."""
+    pl = mission.planner  # not its tracker or uncertainty margin: those change parameters, not the build
+    shape = (
+        mission.uav,
+        mission.radio,
+        (pl.slot_s, pl.replan_period_s, pl.safe_distance_m),
+        mission.obstacles,
+        len(mission.nodes),
+        len(mission.jammers),
+    )
+    return (shape, config, ladder_size(intervals))
 
 
 def forget_built() -> None:

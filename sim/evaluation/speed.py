@@ -43,13 +43,21 @@ def forget_process_caches() -> None:
 
 def companion_start(mission: Mission, planner_name: str, mark: Callable[[str], None] | None = None) -> dict[str, float]:
     """The companion's start, timed as its planner thread runs it (:mod:`companion.flight.executor`): the build
-    of the search's upper end (:func:`plancache.prepare`), the first plan, the build of the replan ladder.
-    ``mark`` (a profiler's) is told where each begins: "build", "cold", "build", then "end"."""
+    before flight (:func:`plancache.prepare`: what the first plan's search surely asks for), the builds it defers
+    to its idle time (``build_deferred``: done while the vehicle arms and climbs, before the first plan is asked
+    for; 7 s after the start in the evaluator's reference flight), the first plan, then the rest of the replan
+    ladder (built in flight between requests). ``mark`` (a profiler's) is told where each begins: "build",
+    "build", "cold", "build", then "end"."""
     say = mark or (lambda _part: None)
     planner = make_planner(planner_name, mission)
     req = PlanRequest.initial(mission, oracle=True)
     say("build")
     prepare_s = plancache.prepare(planner, req)
+    say("build")
+    t0 = time.perf_counter()
+    while hasattr(planner, "build_deferred") and planner.build_deferred():
+        pass
+    idle_s = time.perf_counter() - t0
     say("cold")
     t0 = time.perf_counter()
     plan = planner.plan(req)
@@ -59,9 +67,11 @@ def companion_start(mission: Mission, planner_name: str, mark: Callable[[str], N
     say("end")
     return {
         "prepare_s": prepare_s,
+        "idle_build_s": idle_s,
         "first_plan_s": first_plan_s,
         "replan_ladder_s": ladder_s,
-        "build_s": prepare_s + ladder_s,
+        "build_s": prepare_s,  # before flight; the deferred builds overlap the arming and the climb
+        "total_build_s": prepare_s + idle_s + ladder_s,
         "mission_time_s": plan.mission_time_s,
     }
 
