@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import signal
 import socket
 import subprocess
@@ -28,6 +27,7 @@ from companion.flight.autopilots import AutopilotKind
 from companion.flight.metrics import companion_fields, summarize
 from companion.model import bus
 from companion.model.faults import FaultKind, FaultSpec
+from companion.model.files import write_whole
 from companion.model.mission import Mission
 
 log = logging.getLogger(__name__)
@@ -44,24 +44,14 @@ def free_port(kind: int = socket.SOCK_DGRAM) -> int:
         return int(s.getsockname()[1])
 
 
-def _write_whole(path: Path, text: str, mode: int = 0o644) -> None:
-    """Write ``text`` aside (created with permissions ``mode``) and rename it into place, so that whoever watches
-    for the file (a test's observer, another process of the flight) never reads it half written."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write(text)
-    tmp.replace(path)
-
-
 def _zenoh_files(out: Path, port: int, peer_port: int | None = None) -> tuple[Path, Path]:
     """The hub's config (listening on ``port``) and the peers' (connecting to ``peer_port``, default ``port``)."""
     common = {"mode": "peer", "scouting": {"multicast": {"enabled": False}}}
     hub = out / "zenoh-hub.json5"
     peer = out / "zenoh-peer.json5"
-    _write_whole(hub, json.dumps({**common, "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]}}, indent=1))
+    write_whole(hub, json.dumps({**common, "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]}}, indent=1))
     connect = {"endpoints": [f"tcp/127.0.0.1:{peer_port or port}"], "timeout_ms": -1, "retry": bus.RECONNECT}
-    _write_whole(peer, json.dumps({**common, "listen": {"endpoints": []}, "connect": connect}, indent=1))
+    write_whole(peer, json.dumps({**common, "listen": {"endpoints": []}, "connect": connect}, indent=1))
     return hub, peer
 
 
@@ -79,7 +69,7 @@ def secure_zenoh_files(out: Path, shipped: Path, port: int, peer_port: int | Non
         if "dictionary_file" in auth:
             auth["dictionary_file"] = str((shipped / auth["dictionary_file"]).resolve())
         path = out / f"zenoh-{name}.json5"
-        _write_whole(path, json.dumps(cfg, indent=1), mode=0o600)  # it holds a password
+        write_whole(path, json.dumps(cfg, indent=1), mode=0o600)  # it holds a password
         written.append(path)
     return written[0], written[1], written[2]
 
@@ -353,7 +343,7 @@ def run(
     summary, companion = score(mission, out / "truth.jsonl", out, autopilot)
     if faults:
         summary["faults"] = _fault_report(schedule, relays, companion, summary)
-    _write_whole(out / "summary.json", json.dumps(summary, indent=1) + "\n")
+    write_whole(out / "summary.json", json.dumps(summary, indent=1) + "\n")
     print(f"corridor sitl: {outcome(summary)}; wrote {out / 'summary.json'}", flush=True)
     return 0 if summary["completed"] else 1
 

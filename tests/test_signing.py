@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import stat
 import time
 from pathlib import Path
 
@@ -57,6 +58,21 @@ def test_timestamp_never_goes_back(tmp_path: Path) -> None:
     conn.close()
     # restarted with the clock set back an hour: the persisted timestamp wins
     assert signing.initial_timestamp(key, now - 3600.0) == later + 1
+
+
+def test_the_persisted_timestamp_is_written_whole_and_private(tmp_path: Path) -> None:
+    key = signing.write_key(tmp_path / "key", KEY)
+    key.timestamp_path.write_text("12\n")
+    os.chmod(key.timestamp_path, 0o644)
+    conn = mavutil.mavlink_connection("udpout:127.0.0.1:9", source_system=1)
+    signing.setup(conn, key, 1_800_000_000.0)
+    signing.persist_timestamp(key, conn)
+    ts = conn.mav.signing.timestamp
+    conn.close()
+    assert key.timestamp_path.read_text() == f"{ts}\n"
+    # a new file renamed over the old one (a reader saw the old or the new, never a mix), created owner-only
+    assert stat.S_IMODE(key.timestamp_path.stat().st_mode) == 0o600
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["key", key.timestamp_path.name])
 
 
 def attack(out: Path, gcs_port: int, seconds: float = 6.0) -> None:

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.model.files import write_whole
 from companion.model.mission import Mission
 from companion.planning import kinematic
 from companion.planning.kinematic import KinematicLimit
@@ -98,9 +99,7 @@ def _keep(mission: Mission, start_m: np.ndarray) -> None:
     }
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(record), encoding="utf-8")
-        tmp.replace(path)
+        write_whole(path, json.dumps(record))
     except OSError as exc:
         log.warning("plan cache: cannot write %s (%s)", path, exc)
 

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from companion.model.files import write_whole
+
 log = logging.getLogger(__name__)
 
 KEY_BYTES = 32
@@ -93,12 +95,8 @@ def initial_timestamp(key: SigningKey, now_s: float) -> int:
 def persist_timestamp(key: SigningKey, conn: Any) -> None:
     """Keep the connection's current signing timestamp beside the key (atomic replace)."""
     ts = int(conn.mav.signing.timestamp)
-    tmp = key.timestamp_path.with_name(key.timestamp_path.name + ".tmp")
     try:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(fd, "w") as fh:
-            fh.write(f"{ts}\n")
-        os.replace(tmp, key.timestamp_path)
+        write_whole(key.timestamp_path, f"{ts}\n", 0o600)
     except OSError as exc:
         log.warning("cannot persist the signing timestamp to %s: %s", key.timestamp_path, exc)
 

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from companion.flight.executor import Latency
+from companion.model.files import write_whole
 from companion.model.mission import Mission
 from sim.campaigns import montecarlo, screen
 from sim.evaluation.evaluate import Run
@@ -101,9 +102,7 @@ def violations(mission: Mission, s: dict[str, Any]) -> list[str]:
 
 def write_row(target: Path, row: dict[str, Any]) -> None:
     """One flight's row, there whole or not at all (written aside, then renamed)."""
-    tmp = target.with_suffix(".tmp")
-    tmp.write_text(json.dumps(row) + "\n")
-    tmp.replace(target)
+    write_whole(target, json.dumps(row) + "\n")
 
 
 def _row(out: Path, path: Path, mission: Mission, feasible: bool | str, run: Run) -> dict[str, Any]:
