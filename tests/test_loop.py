@@ -125,23 +125,23 @@ def _own_reference() -> Mission:
     return replace(mission, planner=replace(mission.planner, safe_distance_m=mission.planner.safe_distance_m + 0.01))
 
 
-def _ladder_below(mission: Mission, planner, req: PlanRequest) -> tuple[list[int], list[int]]:
-    """The reference first plan's grid: the ladder sizes below its search's lower end, and those from it up to
-    its plan's (50 intervals of 1 s)."""
+def _fresh_reference() -> tuple[Mission, PlanRequest, Planner, sca.ScaConfig, list[int], list[int]]:
+    """A new process's start on :func:`_own_reference`: its request, a planner with nothing built, the first
+    plan's grid, and the ladder sizes below its search's lower end and those from it up to its plan's (50
+    intervals of 1 s)."""
+    mission = _own_reference()
+    req = PlanRequest.initial(mission, oracle=True)
+    sca.forget_built()
+    planner = make_planner("cfc-sca-fast", mission)
     cfg = planner.cold_grid(req)
     sizes = sca.ladder_sizes(50)
     lowest = sca.ladder_size(math.floor(45.79 / (cfg.interval_slots * mission.planner.slot_s)) - 1)
-    return [n for n in sizes if n < lowest], [n for n in sizes if n >= lowest]
+    return mission, req, planner, cfg, [n for n in sizes if n < lowest], [n for n in sizes if n >= lowest]
 
 
 def test_the_replan_ladder_is_built_between_requests_and_a_request_waits_for_one_build() -> None:
-    mission = _own_reference()
-    req = PlanRequest.initial(mission, oracle=True)
     for latency in (Latency.MEASURED, Latency.DETERMINISTIC):
-        sca.forget_built()  # as a new process starts
-        planner = make_planner("cfc-sca-fast", mission)
-        cfg = planner.cold_grid(req)
-        below, above = _ladder_below(mission, planner, req)
+        mission, req, planner, cfg, below, above = _fresh_reference()
         assert below and above == [50]
         ex = VirtualExecutor(planner, latency)
         ex.start(req, 0.0)  # the build before flight: no size below the search's lower end
@@ -176,12 +176,7 @@ def test_the_replan_ladder_is_built_between_requests_and_a_request_waits_for_one
 
 
 def test_what_the_build_before_flight_defers_is_built_before_a_first_plan_asked_later() -> None:
-    mission = _own_reference()
-    req = PlanRequest.initial(mission, oracle=True)
-    sca.forget_built()
-    planner = make_planner("cfc-sca-fast", mission)
-    cfg = planner.cold_grid(req)
-    below, above = _ladder_below(mission, planner, req)
+    mission, req, planner, cfg, below, above = _fresh_reference()
     ex = VirtualExecutor(planner, Latency.MEASURED)
     ex.start(req, 0.0)
     upper = [n for n in sca.ladder_sizes(100) if n > above[-1]][:1]  # the search's upper end: 67 intervals
@@ -194,12 +189,7 @@ def test_what_the_build_before_flight_defers_is_built_before_a_first_plan_asked_
 
 
 def test_the_threaded_worker_builds_the_replan_ladder_after_the_first_plan() -> None:
-    mission = _own_reference()
-    req = PlanRequest.initial(mission, oracle=True)
-    sca.forget_built()
-    planner = make_planner("cfc-sca-fast", mission)
-    cfg = planner.cold_grid(req)
-    below, _ = _ladder_below(mission, planner, req)
+    mission, req, planner, cfg, below, _ = _fresh_reference()
     ex = ThreadedExecutor(planner)
     ex.start(req, time.time())
     ex.submit(RequestKind.FIRST, req, None, time.time())
