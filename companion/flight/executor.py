@@ -115,7 +115,8 @@ def _solve(planner: Planner, kind: RequestKind, req: PlanRequest, previous: Plan
 
 def _build_deferred(planner: Planner) -> bool:
     """One build the planner deferred to its idle time (``build_deferred``); False when there is none. An exception
-    is logged and the deferred builds are dropped: a size still missing is built when a replan first needs it."""
+    is logged and ends this idle spell; the size that raised is not tried again here, and is built when a plan first
+    needs it."""
     if not hasattr(planner, "build_deferred"):
         return False
     try:

@@ -206,15 +206,16 @@ class CfcScaPlanner:
         """Build the subproblems a cold plan from ``req`` needs; returns the seconds spent.
 
         From a start at rest the kinematic limit, the search's seed, and every ladder
-        size from the search's lower end (the remaining lower bound) to a little
-        beyond the limit's duration, which the seed's probes and the search near it
-        use; otherwise every size from the lower end to the upper end of the search
-        (the initial path's K, the paper's, or the direct seed's when shorter).
-        Building is pure computation but takes seconds, so the companion does it
-        before flight. The rest is deferred to the planner's idle time
-        (:meth:`build_deferred`), largest first: the upper end, where a search that
-        finds nothing near the fastest path starts, then the sizes below the lower
-        end, which only replans near the end of a flight use.
+        size from the search's lower end (the remaining lower bound) up to the seed's
+        two probes (one interval beyond the limit's duration), which those probes and
+        the search below them use; otherwise every size from the lower end to the
+        upper end of the search (the initial path's K, the paper's, or the direct
+        seed's when shorter). Building is pure computation but takes seconds, so the
+        companion does it before flight. The rest is deferred to the planner's idle
+        time (:meth:`build_deferred`), largest first: the upper end, where a search
+        that finds nothing near the fastest path starts, and the gallop's first
+        horizon above the seed, then the sizes below the lower end, which only
+        replans near the end of a flight use.
         """
         t0 = time.perf_counter()
         path = self.initial(req)
