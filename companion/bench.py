@@ -57,10 +57,7 @@ def run(
     t0 = time.perf_counter()
     say("build")
     build_s = plancache.prepare(planner, req)
-    t_idle = time.perf_counter()
-    while hasattr(planner, "build_deferred") and planner.build_deferred():
-        pass  # what the companion's planner thread builds while the vehicle arms and climbs
-    build_s += time.perf_counter() - t_idle
+    build_s += plancache.build_deferred(planner)
     say("cold")
     plan = planner.plan(req)
     cold_total_s = time.perf_counter() - t0

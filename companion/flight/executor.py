@@ -206,6 +206,17 @@ class ThreadedExecutor:
             pass
 
 
+def _clocks() -> tuple[float, float]:
+    """The wall and this process's CPU clocks now (s), for :func:`_with_a_core_s`."""
+    return time.perf_counter(), time.process_time()
+
+
+def _with_a_core_s(since: tuple[float, float]) -> float:
+    """Seconds since ``since`` (:func:`_clocks`) with a core to itself: the lesser of wall and CPU time."""
+    wall0, cpu0 = since
+    return min(time.perf_counter() - wall0, time.process_time() - cpu0)
+
+
 class VirtualExecutor:
     """Solves in-process at submit time; the result is collected at submit time plus its latency.
 
@@ -239,9 +250,9 @@ class VirtualExecutor:
     def start(self, prepare: PlanRequest | None, now_s: float) -> None:
         # the worker thread prepares from the loop's start (ThreadedExecutor): a request that comes before it is
         # done waits for it. Measured as a solve is; the deterministic rule charges it nothing
-        wall0, cpu0 = time.perf_counter(), time.process_time()
+        since = _clocks()
         _prepare(self.planner, prepare)
-        spent_s = min(time.perf_counter() - wall0, time.process_time() - cpu0)
+        spent_s = _with_a_core_s(since)
         self._free_s = now_s + (spent_s if self.latency is Latency.MEASURED else 0.0)
 
     def submit(self, kind: RequestKind, req: PlanRequest, previous: Plan | None, now_s: float) -> None:
@@ -252,18 +263,18 @@ class VirtualExecutor:
         if self._free_s is not None:
             free_s = self._free_s
             while free_s < now_s:
-                wall0, cpu0 = time.perf_counter(), time.process_time()
+                since = _clocks()
                 if not _build_deferred(self.planner):
                     break
                 if self.latency is Latency.MEASURED:
-                    free_s += min(time.perf_counter() - wall0, time.process_time() - cpu0)
+                    free_s += _with_a_core_s(since)
             start_s = max(now_s, free_s)
-        wall0, cpu0 = time.perf_counter(), time.process_time()
+        since = _clocks()
         plan, error = _solve(self.planner, kind, req, previous)
-        wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+        measured_s = _with_a_core_s(since)
         if error:
             self._errors += 1
-        solve_s = min(wall, cpu) if self.latency is Latency.MEASURED else self.rule(kind)
+        solve_s = measured_s if self.latency is Latency.MEASURED else self.rule(kind)
         latency = start_s - now_s + solve_s
         self._free_s = now_s + latency
         self._pending = [(now_s + latency, PlanResult(kind, req, plan, latency, now_s, error))]

@@ -104,6 +104,15 @@ def _keep(mission: Mission, start_m: np.ndarray) -> None:
         log.warning("plan cache: cannot write %s (%s)", path, exc)
 
 
+def build_deferred(planner: Any) -> float:
+    """Every build ``planner`` deferred to its idle time (``build_deferred``), now, as the companion's planner
+    thread does them while the vehicle arms and climbs; returns the seconds spent."""
+    t0 = time.perf_counter()
+    while hasattr(planner, "build_deferred") and planner.build_deferred():
+        pass
+    return time.perf_counter() - t0
+
+
 def prepare(planner: Any, req: PlanRequest) -> float:
     """``planner.prepare(req)`` with the disk cache around it; returns the seconds spent."""
     t0 = time.perf_counter()

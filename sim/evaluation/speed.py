@@ -54,10 +54,7 @@ def companion_start(mission: Mission, planner_name: str, mark: Callable[[str], N
     say("build")
     prepare_s = plancache.prepare(planner, req)
     say("build")
-    t0 = time.perf_counter()
-    while hasattr(planner, "build_deferred") and planner.build_deferred():
-        pass
-    idle_s = time.perf_counter() - t0
+    idle_s = plancache.build_deferred(planner)
     say("cold")
     t0 = time.perf_counter()
     plan = planner.plan(req)
