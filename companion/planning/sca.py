@@ -87,7 +87,9 @@ class ScaConfig:
     speed_weight: float = 0.0
     slack_weight: float = 1e4
     solver_max_iter: int = 50
-    fallback_max_iter: int = 80  # IPOPT converges in ≤ 37 iterations where it converges at all (5 missions)
+    #: IPOPT converged in ≤ 45 iterations where it converged at all: 38 of the 58 IPOPT solves in the cold plans of
+    #: the six hand-made missions and 61 random ones (2026-12-24); the other 20 ran to this limit and failed
+    fallback_max_iter: int = 80
     solver_tol: float = 1e-4
 
 
