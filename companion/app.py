@@ -38,6 +38,9 @@ UAV_ID = "uav1"
 #: How often the loop's series (speed, data, rates, tracks, counters) are recorded, s; the vehicle's telemetry is
 #: recorded at every sample (``world/uav/pose``).
 SERIES_PERIOD_S = 0.4
+#: How long the process waits, once its outputs are written, for the planner thread to end what it was doing (a
+#: deferred build or a solve cannot be cut short, and a process that exits under one aborts in CasADi).
+PLANNER_WAIT_S = 30.0
 
 
 class Sink:
@@ -340,6 +343,7 @@ def run(
         }
         recorder.document("flight/counters", json.dumps(summary, default=str))
         (out_dir / "companion.json").write_text(json.dumps(summary, indent=1) + "\n")
+        loop.executor.wait(PLANNER_WAIT_S)
         return reason, summary
     finally:
         writer.close()

@@ -203,6 +203,9 @@ def test_the_threaded_worker_builds_the_replan_ladder_after_the_first_plan() -> 
         time.sleep(0.05)
     ex.stop()
     assert all(sca.is_built(mission, n, cfg) for n in below)
+    # the worker ends once stopped (the process may then exit: one that exits under a CasADi build aborts)
+    assert ex.wait(60.0)
+    assert not ex.busy
 
 
 def test_planner_bugs_do_not_end_the_flight() -> None:

@@ -368,6 +368,47 @@ def test_a_process_keeps_the_builds_of_its_last_missions_only(reference: Mission
     assert sca.subproblem(missions[1], 6, cfg) is second
 
 
+def test_a_first_plan_after_the_idle_builds_builds_no_solver_and_its_improving_ipopt_is_capped(
+    reference: Mission, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The reference mission's first plan, made after the build before flight and the builds it defers (as the
+    companion's comes after them): it creates no solver (the IPOPT its improving tries hand over to was built in
+    the idle time; creating it took 0.15 s of this plan), and those tries stop at ``improve_max_iter``, not at
+    the cap of the IPOPT that a search's probes hand over to (the direct seed's try at 50 intervals runs to it)."""
+    from companion.flight import plancache
+    from companion.planning import sca
+
+    sca.forget_built()  # as a new process starts
+    planner = make_planner("cfc-sca-fast", reference)
+    req = PlanRequest.initial(reference, oracle=True)
+    plancache.prepare(planner, req)
+    plancache.build_deferred(planner)
+    created: list[tuple[int, str]] = []
+    improving: list[int] = []
+    function, solve = ConvexSubproblem._function, ConvexSubproblem.solve
+
+    def spy_function(self, solver):
+        if not self.has_solver(solver):
+            created.append((self.n, solver))
+        return function(self, solver)
+
+    def spy_solve(self, sp, x0, solvers=None):
+        sol = solve(self, sp, x0, solvers)
+        if solvers == [sca.IPOPT_IMPROVE]:
+            improving.append(sol.iterations)
+        return sol
+
+    monkeypatch.setattr(ConvexSubproblem, "_function", spy_function)
+    monkeypatch.setattr(ConvexSubproblem, "solve", spy_solve)
+    plan = planner.plan(req)
+    assert plan.usable, plan.detail
+    assert created == []
+    cfg = planner.cold_grid(req)
+    assert cfg.improve_max_iter < cfg.fallback_max_iter
+    assert improving, "no improving try handed over to IPOPT"
+    assert max(improving) <= cfg.improve_max_iter, improving
+
+
 @pytest.mark.slow
 def test_the_search_gallops_up_to_the_horizon_the_bisection_down_finds(
     reference: Mission, monkeypatch: pytest.MonkeyPatch

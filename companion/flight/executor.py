@@ -92,7 +92,14 @@ class PlanExecutor(Protocol):
         """Results whose solve has finished by ``now_s``."""
         ...
 
-    def stop(self) -> None: ...
+    def stop(self) -> None:
+        """Ask no more of the planner; returns at once (see :meth:`wait`)."""
+        ...
+
+    def wait(self, timeout_s: float) -> bool:
+        """After :meth:`stop`, wait up to ``timeout_s`` for the planner to finish what it was doing; True when it
+        has (a process must not exit while a CasADi build or solve runs in a worker thread: it aborts)."""
+        ...
 
 
 def _solve(planner: Planner, kind: RequestKind, req: PlanRequest, previous: Plan | None) -> tuple[Plan | None, str]:
@@ -180,7 +187,23 @@ class ThreadedExecutor:
 
     def stop(self) -> None:
         self._stopping.set()  # no build begins after this (one in progress ends: CasADi's cannot be cut short)
-        self._requests.put(None)
+        try:  # a request not begun yet is not solved
+            self._requests.get_nowait()
+        except queue.Empty:
+            pass
+        try:
+            self._requests.put_nowait(None)
+        except queue.Full:  # a request submitted meanwhile: the worker stops after it
+            log.debug("planner worker: a request came as it was stopped")
+
+    def wait(self, timeout_s: float) -> bool:
+        if self._thread is None:
+            return True
+        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            log.warning("planner worker: still solving or building %.1f s after the flight ended", timeout_s)
+            return False
+        return True
 
     def _run(self) -> None:
         _prepare(self.planner, self._prepare_req)
@@ -290,3 +313,6 @@ class VirtualExecutor:
 
     def stop(self) -> None:
         self._pending.clear()
+
+    def wait(self, timeout_s: float) -> bool:
+        return True  # it solves in the caller's thread

@@ -35,6 +35,7 @@ from companion.planning.obstacles import correct
 from companion.planning.plan import Plan, expected_bits, remaining_lower_bound_s
 from companion.planning.safety import violations
 from companion.planning.sca import (
+    IPOPT_IMPROVE,
     ConvexSubproblem,
     ScaConfig,
     SolveStatus,
@@ -177,7 +178,8 @@ class CfcScaPlanner:
         self._sigmas = mission.planner.uncertainty_sigmas  # the margin of the plan being made (see _plan)
         self._solved_sizes: set[tuple[ScaConfig, int]] = set()  # what the search being made solved (see _bisect)
         self._tolerance = 0.0  # the bisection's bracket, × its horizon, of the search being made (see _plan_at)
-        self._deferred: list[tuple[ScaConfig, int]] = []  # sizes to build when the planner is idle (build_deferred)
+        # sizes to build when the planner is idle, and the solver of each (None: the subproblem; see build_deferred)
+        self._deferred: list[tuple[ScaConfig, int, str | None]] = []
 
     # ---------------------------------------------------------------- helpers
     def problem(self, config: ScaConfig, intervals: int) -> ConvexSubproblem:
@@ -215,7 +217,10 @@ class CfcScaPlanner:
         time (:meth:`build_deferred`), largest first: the upper end, where a search
         that finds nothing near the fastest path starts, and the gallop's first
         horizon above the seed, then the sizes below the lower end, which only
-        replans near the end of a flight use.
+        replans near the end of a flight use; last, for the sizes of the search
+        up to :data:`FALLBACK_MAX_INTERVALS`, the IPOPT that the tries that can
+        only improve a plan hand over to (0.15 s of the reference mission's first
+        plan when it was built there).
         """
         t0 = time.perf_counter()
         path = self.initial(req)
@@ -241,6 +246,9 @@ class CfcScaPlanner:
             if size >= lowest:
                 self.problem(cfg, size)
         self._defer(cfg, [*later, *(size for size in sizes if size < lowest)])
+        if not self.fixed_horizon:
+            searched = {size for size in sizes if size >= lowest} | set(later)
+            self._defer(cfg, sorted(s for s in searched if s <= FALLBACK_MAX_INTERVALS), IPOPT_IMPROVE)
         return time.perf_counter() - t0
 
     def prepare_replans(self, plan: Plan) -> float:
@@ -259,21 +267,28 @@ class CfcScaPlanner:
         cfg = self.grid_of(plan)
         self._defer(cfg, ladder_sizes(intervals_for(plan.trajectory.duration_s, self.mission, cfg)))
 
-    def _defer(self, cfg: ScaConfig, sizes: list[int]) -> None:
+    def _defer(self, cfg: ScaConfig, sizes: list[int], solver: str | None = None) -> None:
+        """Defer the build of ``sizes``, or with ``solver`` of that solver for each (the subproblem first)."""
         known = set(self._deferred)
-        self._deferred.extend((cfg, size) for size in sizes if (cfg, size) not in known)
-        # the largest first: the replans reach the smaller sizes later
-        self._deferred.sort(key=lambda item: -item[1])
+        self._deferred.extend((cfg, size, solver) for size in sizes if (cfg, size, solver) not in known)
+        # the subproblems before any solver they can hand over to, the largest first: the replans reach the smaller
+        # sizes later
+        self._deferred.sort(key=lambda item: (item[2] is not None, -item[1]))
 
     def build_deferred(self) -> bool:
-        """Build the largest deferred size not built yet; False when none is left. One build is a fraction of
-        a second on the reference mission (seconds on a five-node one); the executor calls this between
-        requests, and a request that comes meanwhile waits for the one build."""
+        """Make the first deferred build not done yet; False when none is left. One build is a fraction of a
+        second on the reference mission (seconds on a five-node one); the executor calls this between requests,
+        and a request that comes meanwhile waits for the one build."""
         while self._deferred:
-            cfg, size = self._deferred.pop(0)
-            if not is_built(self.mission, size, cfg):
+            cfg, size, solver = self._deferred.pop(0)
+            if solver is None and not is_built(self.mission, size, cfg):
                 self.problem(cfg, size)
                 return True
+            if solver is not None and is_built(self.mission, size, cfg):  # a solver of a subproblem kept
+                prob = self.problem(cfg, size)
+                if solver in (*prob.solvers, *prob.fallback(improve_only=True)) and not prob.has_solver(solver):
+                    prob.build_solver(solver)
+                    return True
         return False
 
     def _subproblem(self, req: PlanRequest, prob: ConvexSubproblem, active: int, ref: np.ndarray) -> Subproblem:
@@ -344,13 +359,16 @@ class CfcScaPlanner:
         max_iterations: int,
         stop_when_feasible: bool,
         robust: bool = True,
+        improve_only: bool = False,
     ) -> _Attempt:
         """Algorithm 3 at a fixed number of active intervals.
 
         Each iteration solves the subproblem linearised at the previous iterate and
         checks the result on the slot grid with the true model; the best verified
         iterate is kept. Stops on convergence, on the first verified iterate when
-        asked, or when the data slack stalls (the horizon is too short).
+        asked, or when the data slack stalls (the horizon is too short). ``robust``:
+        IPOPT takes over where fatrop gives up; ``improve_only`` (a try that can only
+        improve a plan in hand), IPOPT with its shorter cap (``ScaConfig.improve_max_iter``).
         """
         cfg = prob.config
         best: _Attempt | None = None
@@ -372,8 +390,8 @@ class CfcScaPlanner:
                     log.debug("%s: kept fatrop's last iterate (%s), verified", self.name, sol.status)
                     sol = replace(sol, ok=True, status=f"{sol.status}, iterate verified", verified_iterate=True)
                     checked = probe
-            if not sol.ok and robust and len(prob.solvers) > 1:
-                sol = prob.solve(sp, x0, prob.solvers[1:])
+            if not sol.ok and robust and prob.fallback(improve_only):
+                sol = prob.solve(sp, x0, prob.fallback(improve_only))
             if not sol.ok:
                 if last is None:
                     last = _Attempt(
@@ -441,12 +459,13 @@ class CfcScaPlanner:
         iterations: int,
         stop_when_feasible: bool,
         robust: bool = True,
+        improve_only: bool = False,
     ) -> _Attempt:
         prob = self.problem(cfg, size)
         self._solved_sizes.add((cfg, prob.n))
         ref, states = self._reference(prob, active, path_m)
         guess = prob.guess(states, np.zeros((prob.n, 3)))
-        return self._sca(req, prob, active, ref, guess, iterations, stop_when_feasible, robust)
+        return self._sca(req, prob, active, ref, guess, iterations, stop_when_feasible, robust, improve_only)
 
     def _search(
         self,
@@ -569,7 +588,7 @@ class CfcScaPlanner:
                     stats,
                     cfg,
                     n_try,
-                    self._probe(req, cfg, n_try, seed_m, n_try, cfg.max_iterations, True, _cheap_fallback(n_try)),
+                    self._probe(req, cfg, n_try, seed_m, n_try, cfg.max_iterations, True, _cheap_fallback(n_try), True),
                 )
                 found = att.feasible
                 if found:
@@ -745,7 +764,15 @@ class CfcScaPlanner:
             # the plan is verified already: IPOPT takes over only where it is cheap (see FALLBACK_MAX_INTERVALS);
             # a cold replan in flight is not polished (see COLD_REPLAN_TOLERANCE)
             polish = self._probe(
-                req, cfg, best_n, best.trajectory.position_m, best_n, cfg.max_iterations, False, _cheap_fallback(best_n)
+                req,
+                cfg,
+                best_n,
+                best.trajectory.position_m,
+                best_n,
+                cfg.max_iterations,
+                False,
+                _cheap_fallback(best_n),
+                improve_only=True,
             )
             stats["iterations"] += polish.iterations
             if polish.feasible:

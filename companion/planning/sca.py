@@ -90,7 +90,15 @@ class ScaConfig:
     #: IPOPT converged in ≤ 45 iterations where it converged at all: 38 of the 58 IPOPT solves in the cold plans of
     #: the six hand-made missions and 61 random ones (2026-12-24); the other 20 ran to this limit and failed
     fallback_max_iter: int = 80
+    #: IPOPT's cap where it can only improve a plan the search holds already (:data:`IPOPT_IMPROVE`): none of the
+    #: converged solves above took more than 45 iterations, so the 30 more of ``fallback_max_iter`` were spent on
+    #: failing ones (the reference mission's direct seed: 80 iterations, 0.19 s, then no plan)
+    improve_max_iter: int = 50
     solver_tol: float = 1e-4
+
+
+#: The IPOPT of a try that can only improve a plan in hand: its own solver, capped at ``improve_max_iter``.
+IPOPT_IMPROVE = "ipopt:improve"
 
 
 @dataclass(frozen=True)
@@ -397,17 +405,37 @@ class ConvexSubproblem:
                 {
                     "ipopt.print_level": 0,
                     "ipopt.sb": "yes",
-                    "ipopt.max_iter": cfg.fallback_max_iter,
+                    "ipopt.max_iter": cfg.improve_max_iter if solver == IPOPT_IMPROVE else cfg.fallback_max_iter,
                     "ipopt.tol": cfg.solver_tol,
                     "ipopt.mu_strategy": "adaptive",
                 }
             )
         return opts
 
+    def fallback(self, improve_only: bool = False) -> list[str]:
+        """The solvers that take over where the first (fatrop) gives up: IPOPT, or with ``improve_only`` (a try that
+        can only improve a plan in hand) IPOPT capped at ``improve_max_iter`` (:data:`IPOPT_IMPROVE`); none when
+        only one solver is available."""
+        if len(self.solvers) < 2:
+            return []
+        return [IPOPT_IMPROVE] if improve_only and self.solvers[1] == "ipopt" else self.solvers[1:]
+
+    def has_solver(self, solver: str) -> bool:
+        """Whether ``solver`` (of :attr:`solvers`, or :data:`IPOPT_IMPROVE`) is built."""
+        return solver in self._functions
+
+    def build_solver(self, solver: str) -> float:
+        """Build ``solver`` now (it is otherwise built on its first solve); returns the seconds spent."""
+        t0 = time.perf_counter()
+        self._function(solver)
+        return time.perf_counter() - t0
+
     def _function(self, solver: str) -> ca.Function:
-        """The subproblem's NLP solver ``solver`` (built once)."""
+        """The subproblem's NLP solver ``solver`` (built once): a plugin name, or :data:`IPOPT_IMPROVE`."""
         if solver not in self._functions:
-            self._functions[solver] = ca.nlpsol(f"sca_{solver}", solver, self._nlp, self.solver_options(solver))
+            plugin = solver.split(":")[0]
+            name = f"sca_{solver.replace(':', '_')}"
+            self._functions[solver] = ca.nlpsol(name, plugin, self._nlp, self.solver_options(solver))
         return self._functions[solver]
 
     # ------------------------------------------------------------------ solve
