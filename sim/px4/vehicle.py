@@ -39,7 +39,7 @@ class VehicleParams:
 
 @dataclass(frozen=True)
 class VehicleState:
-    """Position (m), velocity (m/s), specific thrust (m/s², thrust/mass), all (3,) ENU."""
+    """Position (m), velocity (m/s), specific thrust (m/s², thrust/mass), all (3,) float arrays, ENU."""
 
     position_m: np.ndarray
     velocity_m_s: np.ndarray
@@ -89,16 +89,31 @@ def _norm(v: np.ndarray) -> float:
     return math.sqrt(float(v.dot(v)))
 
 
+Vec3 = tuple[float, float, float]
+
+
+def _xyz(v: np.ndarray | tuple[float, ...]) -> Vec3:
+    """A (3,) vector as three Python floats: the physics and the controller run at 250 Hz on them, where numpy's
+    per-call overhead on (3,) arrays was most of their time."""
+    x, y, z = np.asarray(v, dtype=float).tolist()
+    return x, y, z
+
+
+def _limited(f: Vec3, params: VehicleParams) -> Vec3:
+    fx, fy, fz = f
+    f_max = params.thrust_to_weight * GRAVITY_M_S2
+    fz = min(max(fz, 0.0), f_max)
+    horiz = math.hypot(fx, fy)
+    h_max = min(fz * math.tan(params.max_tilt_rad), math.sqrt(max(f_max**2 - fz**2, 0.0)))
+    if horiz > h_max:
+        scale = h_max / horiz
+        fx, fy = fx * scale, fy * scale
+    return fx, fy, fz
+
+
 def limit_thrust(thrust_m_s2: np.ndarray, params: VehicleParams) -> np.ndarray:
     """The thrust vector within the tilt and thrust limits (keeps the vertical part)."""
-    f = np.asarray(thrust_m_s2, dtype=float).copy()
-    f_max = params.thrust_to_weight * GRAVITY_M_S2
-    f[2] = min(max(f[2], 0.0), f_max)
-    horiz = float(np.hypot(f[0], f[1]))
-    h_max = min(f[2] * math.tan(params.max_tilt_rad), math.sqrt(max(f_max**2 - f[2] ** 2, 0.0)))
-    if horiz > h_max:
-        f[:2] *= h_max / horiz
-    return f
+    return np.array(_limited(_xyz(thrust_m_s2), params))
 
 
 def power_w(state: VehicleState, params: VehicleParams) -> float:
@@ -109,21 +124,36 @@ def power_w(state: VehicleState, params: VehicleParams) -> float:
 
 def step(state: VehicleState, command: ThrustCommand, params: VehicleParams, dt_s: float) -> VehicleState:
     """Advance the vehicle by dt (pure)."""
-    f_des = limit_thrust(command.thrust_m_s2, params)
+    dx, dy, dz = _limited(command.thrust_m_s2.tolist(), params)
     blend = 1.0 - math.exp(-dt_s / params.attitude_tau_s)
-    f = state.thrust_m_s2 + (f_des - state.thrust_m_s2) * blend
-    accel = f - GRAVITY_M_S2 * UP - params.drag_per_s * (state.velocity_m_s - np.asarray(params.wind_m_s))
-    v = state.velocity_m_s + accel * dt_s
-    p = state.position_m + v * dt_s
+    tx, ty, tz = state.thrust_m_s2.tolist()
+    fx, fy, fz = tx + (dx - tx) * blend, ty + (dy - ty) * blend, tz + (dz - tz) * blend
+    vx, vy, vz = state.velocity_m_s.tolist()
+    wx, wy, wz = params.wind_m_s
+    k = params.drag_per_s
+    vx, vy, vz = (
+        vx + (fx - k * (vx - wx)) * dt_s,
+        vy + (fy - k * (vy - wy)) * dt_s,
+        vz + (fz - GRAVITY_M_S2 - k * (vz - wz)) * dt_s,
+    )
+    px, py, pz = state.position_m.tolist()
+    px, py, pz = px + vx * dt_s, py + vy * dt_s, pz + vz * dt_s
     on_ground = False
-    if p[2] <= state.ground_z_m:
-        p = p.copy()
-        p[2] = state.ground_z_m
-        if v[2] <= 0.0:
-            v = np.zeros(3)
-            on_ground = f[2] <= GRAVITY_M_S2
+    if pz <= state.ground_z_m:
+        pz = state.ground_z_m
+        if vz <= 0.0:
+            vx = vy = vz = 0.0
+            on_ground = fz <= GRAVITY_M_S2
     energy = state.energy_used_j + power_w(state, params) * dt_s
-    return VehicleState(p, v, f, command.yaw_rad, on_ground, state.ground_z_m, energy)
+    return VehicleState(
+        np.array((px, py, pz)),
+        np.array((vx, vy, vz)),
+        np.array((fx, fy, fz)),
+        command.yaw_rad,
+        on_ground,
+        state.ground_z_m,
+        energy,
+    )
 
 
 # ------------------------------------------------------------------ controller
@@ -171,38 +201,55 @@ def control(
     gains: Gains = Gains(),
 ) -> tuple[ThrustCommand, ControllerState]:
     """One step of the cascaded position/velocity controller (pure)."""
-    v_sp = np.zeros(3) if sp.velocity_m_s is None else np.asarray(sp.velocity_m_s, dtype=float).copy()
+    sx, sy, sz = (0.0, 0.0, 0.0) if sp.velocity_m_s is None else _xyz(sp.velocity_m_s)
     if sp.position_m is not None:
-        err = np.asarray(sp.position_m, dtype=float) - state.position_m
-        dist = _norm(err)
+        tx, ty, tz = _xyz(sp.position_m)
+        px, py, pz = state.position_m.tolist()
+        ex, ey, ez = tx - px, ty - py, tz - pz
+        dist = math.sqrt(ex * ex + ey * ey + ez * ez)
         if dist > 1e-9:
             stop = math.sqrt(2.0 * gains.stop_accel_fraction * limits.max_accel_m_s2 * dist)
-            v_sp = v_sp + err / dist * min(gains.position_per_s * dist, stop)
-    speed = _norm(v_sp)
+            gain = min(gains.position_per_s * dist, stop)
+            sx, sy, sz = sx + ex / dist * gain, sy + ey / dist * gain, sz + ez / dist * gain
+    speed = math.sqrt(sx * sx + sy * sy + sz * sz)
     if speed > limits.max_speed_m_s:
-        v_sp *= limits.max_speed_m_s / speed
+        scale = limits.max_speed_m_s / speed
+        sx, sy, sz = sx * scale, sy * scale, sz * scale
     if limits.max_climb_m_s is not None:
-        v_sp[2] = min(v_sp[2], limits.max_climb_m_s)
+        sz = min(sz, limits.max_climb_m_s)
     if limits.max_descent_m_s is not None:
-        v_sp[2] = max(v_sp[2], -limits.max_descent_m_s)
-    a_ff = np.zeros(3) if sp.acceleration_m_s2 is None else np.asarray(sp.acceleration_m_s2, dtype=float)
-    v_err = v_sp - state.velocity_m_s
-    a_sp = a_ff + gains.velocity_per_s * v_err + ctrl.integral_m_s2
-    norm = _norm(a_sp)
+        sz = max(sz, -limits.max_descent_m_s)
+    fx, fy, fz = (0.0, 0.0, 0.0) if sp.acceleration_m_s2 is None else _xyz(sp.acceleration_m_s2)
+    vx, vy, vz = state.velocity_m_s.tolist()
+    ix, iy, iz = ctrl.integral_m_s2.tolist()
+    kv = gains.velocity_per_s
+    evx, evy, evz = sx - vx, sy - vy, sz - vz
+    ax, ay, az = fx + kv * evx + ix, fy + kv * evy + iy, fz + kv * evz + iz
+    norm = math.sqrt(ax * ax + ay * ay + az * az)
     saturated = norm > limits.max_accel_m_s2
     if saturated:
-        a_sp *= limits.max_accel_m_s2 / norm
-    v_now = _norm(state.velocity_m_s)
+        scale = limits.max_accel_m_s2 / norm
+        ax, ay, az = ax * scale, ay * scale, az * scale
+    v_now = math.sqrt(vx * vx + vy * vy + vz * vz)
     if v_now > 1e-6:  # speed governor: never accelerate along the velocity past the speed limit
-        along = state.velocity_m_s / v_now
-        a_along = float(a_sp @ along)
-        cap = gains.velocity_per_s * (limits.max_speed_m_s - v_now)
+        lx, ly, lz = vx / v_now, vy / v_now, vz / v_now
+        a_along = ax * lx + ay * ly + az * lz
+        cap = kv * (limits.max_speed_m_s - v_now)
         if a_along > cap:
-            a_sp = a_sp - (a_along - cap) * along
+            cut = a_along - cap
+            ax, ay, az = ax - cut * lx, ay - cut * ly, az - cut * lz
     integral = ctrl.integral_m_s2
     if not saturated and not state.on_ground:  # anti-windup: integrate only when not saturated
-        integral = np.clip(integral + gains.velocity_integral_per_s2 * v_err * dt_s, -2.0, 2.0)
-    thrust = a_sp + GRAVITY_M_S2 * UP + params.drag_per_s * state.velocity_m_s
+        ki = gains.velocity_integral_per_s2
+        integral = np.array(
+            (
+                min(max(ix + ki * evx * dt_s, -2.0), 2.0),
+                min(max(iy + ki * evy * dt_s, -2.0), 2.0),
+                min(max(iz + ki * evz * dt_s, -2.0), 2.0),
+            )
+        )
+    k = params.drag_per_s
+    thrust = np.array((ax + k * vx, ay + k * vy, az + GRAVITY_M_S2 + k * vz))
     if sp.yaw_rad is not None:
         yaw = float(sp.yaw_rad)
     elif sp.yaw_rate_rad_s is not None:
