@@ -216,7 +216,7 @@ def report(native: dict[str, Native], parts: dict[str, collections.Counter], com
         first, most = c.most_common(1)[0]
         solver = c[CATEGORIES[0]] + c[CATEGORIES[1]] + c[CATEGORIES[2]]
         text = f"- **{n}**: the largest share is {first} ({100 * most / total:.0f} %)"
-        if solver:
+        if 100 * solver / total >= 0.5:  # a share that rounds to 0 % is not stated
             text += (
                 f"; the problem's functions and the solvers together are {100 * solver / total:.0f} %, and the "
                 f"functions (SX virtual machine) are {100 * c[CATEGORIES[0]] / solver:.0f} % of that"
