@@ -188,6 +188,43 @@ def test_what_the_build_before_flight_defers_is_built_before_a_first_plan_asked_
     assert first.latency_s <= first.plan.solve_time_s + 0.05  # it waited for none of them
 
 
+def test_the_solvers_deferred_for_a_first_plan_are_not_built_after_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The IPOPT that a first plan's improving tries hand over to is built in the idle time before the first
+    plan; a first plan asked at once (before any idle build) makes do without it, and the idle time after it
+    builds the replan ladder only (on a five-node mission one such IPOPT is seconds, which a warm replan that
+    came meanwhile would wait for)."""
+    mission, req, planner, cfg, below, _ = _fresh_reference()
+    built: list[tuple[int, str]] = []
+    build_solver = sca.ConvexSubproblem.build_solver
+
+    def spy(self, solver):
+        built.append((self.n, solver))
+        return build_solver(self, solver)
+
+    monkeypatch.setattr(sca.ConvexSubproblem, "build_solver", spy)
+    ex = VirtualExecutor(planner, Latency.MEASURED)
+    ex.start(req, 0.0)
+    ex.submit(RequestKind.FIRST, req, None, 0.0)
+    ready_s = ex.next_ready_s()
+    assert ready_s is not None
+    (first,) = ex.collect(ready_s)
+    assert first.plan is not None and first.plan.usable
+    ex.submit(RequestKind.WARM, req, first.plan, ready_s + 100.0)  # long after: every deferred build is done
+    (warm,) = ex.collect(ex.next_ready_s())
+    assert warm.plan is not None
+    assert all(sca.is_built(mission, n, cfg) for n in below)
+    assert built == []
+
+    # asked a minute after the start, the first plan comes after the IPOPT was built in the idle time
+    mission, req, planner, cfg, _, _ = _fresh_reference()
+    ex = VirtualExecutor(planner, Latency.MEASURED)
+    ex.start(req, 0.0)
+    ex.submit(RequestKind.FIRST, req, None, 60.0)
+    (first,) = ex.collect(ex.next_ready_s())
+    assert first.plan is not None and first.plan.usable
+    assert built and {solver for _, solver in built} == {sca.IPOPT_IMPROVE}
+
+
 def test_the_threaded_worker_builds_the_replan_ladder_after_the_first_plan() -> None:
     mission, req, planner, cfg, below, _ = _fresh_reference()
     ex = ThreadedExecutor(planner)

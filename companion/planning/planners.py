@@ -220,7 +220,7 @@ class CfcScaPlanner:
         replans near the end of a flight use; last, for the sizes of the search
         up to :data:`FALLBACK_MAX_INTERVALS`, the IPOPT that the tries that can
         only improve a plan hand over to (0.15 s of the reference mission's first
-        plan when it was built there).
+        plan when it was built there), until the first plan (see :meth:`defer_replans`).
         """
         t0 = time.perf_counter()
         path = self.initial(req)
@@ -263,7 +263,11 @@ class CfcScaPlanner:
     def defer_replans(self, plan: Plan) -> None:
         """Defer the build of every ladder size the replans along ``plan`` can ask for (see
         :meth:`build_deferred`): the replans shrink through them from the plan's size down, one every few
-        seconds of flight, so the companion builds them while its planner would otherwise wait."""
+        seconds of flight, so the companion builds them while its planner would otherwise wait. The solvers
+        deferred for the first plan (see :meth:`prepare`) and not built by then are dropped: on a five-node
+        mission one is 1.6–2.7 s of IPOPT's creation, which a warm replan that came meanwhile would wait for,
+        and a later cold replan that needs one creates it."""
+        self._deferred = [item for item in self._deferred if item[2] is None]
         cfg = self.grid_of(plan)
         self._defer(cfg, ladder_sizes(intervals_for(plan.trajectory.duration_s, self.mission, cfg)))
 
