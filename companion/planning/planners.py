@@ -290,7 +290,8 @@ class CfcScaPlanner:
                 return True
             if solver is not None and is_built(self.mission, size, cfg):  # a solver of a subproblem kept
                 prob = self.problem(cfg, size)
-                if solver in (*prob.solvers, *prob.fallback(improve_only=True)) and not prob.has_solver(solver):
+                # only the improving IPOPT is deferred (see prepare); none where this process has no IPOPT
+                if solver in prob.fallback(improve_only=True) and not prob.has_solver(solver):
                     prob.build_solver(solver)
                     return True
         return False
@@ -394,8 +395,9 @@ class CfcScaPlanner:
                     log.debug("%s: kept fatrop's last iterate (%s), verified", self.name, sol.status)
                     sol = replace(sol, ok=True, status=f"{sol.status}, iterate verified", verified_iterate=True)
                     checked = probe
-            if not sol.ok and robust and prob.fallback(improve_only):
-                sol = prob.solve(sp, x0, prob.fallback(improve_only))
+            fallback = prob.fallback(improve_only) if robust else []
+            if not sol.ok and fallback:
+                sol = prob.solve(sp, x0, fallback)
             if not sol.ok:
                 if last is None:
                     last = _Attempt(
