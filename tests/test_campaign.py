@@ -187,6 +187,26 @@ def test_verdicts_of_another_screen_version_are_screened_again(tmp_path: Path) -
 
 
 @pytest.mark.slow
+def test_the_screen_in_worker_processes_gives_the_serial_verdicts_and_keeps_each_as_it_comes(tmp_path: Path) -> None:
+    """A campaign screens where it flies (two spawned processes here): the same verdicts as one after the other in
+    this process, a hand-built infeasible mission among them; screen.json holds them all, and a folder that already
+    holds some verdicts screens only the others."""
+    drawn = campaign.draw_missions(tmp_path / "drawn", 2, 2)
+    jammed_path = MISSIONS / "hard-jammed-node.toml"
+    missions = [*drawn, (jammed_path, Mission.from_file(jammed_path))]
+    serial = campaign.screened(tmp_path / "serial", missions, workers=1)
+    spawned = campaign.screened(tmp_path / "spawned", missions, workers=2)
+    assert spawned == serial and set(serial) == {m.name for _, m in missions}
+    assert isinstance(serial["hard-jammed-node"], str) and "below r_min" in serial["hard-jammed-node"]
+    kept = json.loads((tmp_path / "spawned" / "screen.json").read_text())
+    assert kept == {"version": screen_module.VERSION, "verdicts": serial}
+    kept["verdicts"] = {"hard-jammed-node": "kept"}  # as if interrupted after one verdict
+    (tmp_path / "spawned" / "screen.json").write_text(json.dumps(kept))
+    resumed = campaign.screened(tmp_path / "spawned", missions, workers=2)
+    assert resumed == {**serial, "hard-jammed-node": "kept"}
+
+
+@pytest.mark.slow
 def test_a_small_campaign_and_its_aggregate(tmp_path: Path) -> None:
     out = tmp_path / "campaign"
     results = campaign.run_random(3, 2, out, ["cfc-sca-fast"], workers=2, progress=False)  # 1–2 nodes: CI time

@@ -28,7 +28,7 @@ from companion.model.files import write_whole
 from companion.model.mission import Mission
 from sim.campaigns import montecarlo, screen
 from sim.evaluation.evaluate import Run
-from sim.evaluation.pool import Flight, bar, run_flights
+from sim.evaluation.pool import Flight, bar, run_flights, run_tasks
 from sim.missionfile import dumps
 
 log = logging.getLogger(__name__)
@@ -67,9 +67,20 @@ def draw_missions(out: Path, n: int, seed: int) -> list[tuple[Path, Mission]]:
     return missions
 
 
-def screened(out: Path, missions: list[tuple[Path, Mission]]) -> dict[str, bool | str]:
+def screened(
+    out: Path,
+    missions: list[tuple[Path, Mission]],
+    workers: int = 1,
+    scheduler: str | None = None,
+    progress: bool = False,
+) -> dict[str, bool | str]:
     """The screen's verdict per mission name, kept in ``out/screen.json`` with the screen's version
-    (:data:`screen.VERSION`): verdicts of another version (or of the flat file before versions) are screened again."""
+    (:data:`screen.VERSION`): verdicts of another version (or of the flat file before versions) are screened again.
+
+    The missions not yet screened are screened where the flights fly (``workers`` local processes, or
+    ``scheduler``; see :func:`sim.evaluation.pool.run_tasks`), and each verdict is kept as it comes, so an
+    interrupted screen resumes where it stopped."""
+    out.mkdir(parents=True, exist_ok=True)
     path = out / "screen.json"
     kept = json.loads(path.read_text()) if path.exists() else {}
     known: dict[str, bool | str] = {}
@@ -77,11 +88,22 @@ def screened(out: Path, missions: list[tuple[Path, Mission]]) -> dict[str, bool 
         known = dict(kept["verdicts"])
     elif kept:
         log.info("%s: verdicts of another screen version; screening again", path)
-    for _, mission in missions:
-        if mission.name not in known:
-            known[mission.name] = screen.screen(mission, TIME_LIMIT_S)
-    path.write_text(json.dumps({"version": screen.VERSION, "verdicts": known}, indent=1) + "\n")
+    todo = [mission for _, mission in missions if mission.name not in known]
+
+    def keep(k: int, verdict: bool | str) -> None:
+        known[todo[k].name] = verdict
+        write_whole(path, json.dumps({"version": screen.VERSION, "verdicts": known}, indent=1) + "\n")
+
+    if todo:
+        labels = [f"screen {m.name}" for m in todo]
+        run_tasks(screen_one, todo, labels, workers, scheduler, bar if progress else None, on_result=keep)
+    write_whole(path, json.dumps({"version": screen.VERSION, "verdicts": known}, indent=1) + "\n")
     return known
+
+
+def screen_one(mission: Mission) -> bool | str:
+    """The screen's verdict on one mission against the evaluator's time limit (what a worker runs)."""
+    return screen.screen(mission, TIME_LIMIT_S)
 
 
 def violations(mission: Mission, s: dict[str, Any]) -> list[str]:
@@ -132,7 +154,7 @@ def run_random(
 ) -> dict[str, Any]:
     """Draw, screen and fly the campaign (resuming what ``out/runs`` holds); returns results.json's dict."""
     missions = draw_missions(out, n, seed)
-    verdicts = screened(out, missions)
+    verdicts = screened(out, missions, workers, scheduler, progress)
     runs_dir = out / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
     todo: list[tuple[Path, Mission, str]] = []

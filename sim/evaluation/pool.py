@@ -8,7 +8,8 @@ for. Local workers are spawned processes (one interpreter each: CasADi is not
 shared across fork); a Dask scheduler (``tcp://HOST:8786``) runs them on its
 workers, which need corridor installed (the mission travels with the task, so
 they need no mission files), and ``local`` starts a ``LocalCluster`` of
-``workers`` single-threaded worker processes on this machine.
+``workers`` single-threaded worker processes on this machine. The same places run a
+campaign's other work per mission (:func:`run_tasks`: the feasibility screen).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from collections.abc import Callable, Iterable
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 from companion.flight.executor import Latency
 from companion.flight.interrupt import interruptible
@@ -31,6 +32,9 @@ from companion.model.mission import Mission
 from sim.evaluation.evaluate import Run, fly
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+R = TypeVar("R")
 
 
 class PoolError(ConnectionError):
@@ -87,37 +91,54 @@ def run_flights(
     ``on_result(k, run)`` is called as each flight ends (in the order they end), so that a campaign can keep
     what is done when it is interrupted.
     """
+    labels = [f.label for f in flights]
+    return run_tasks(fly_one, flights, labels, workers, scheduler, progress, connect_timeout_s, on_result)
+
+
+def run_tasks(
+    fn: Callable[[T], R],
+    tasks: list[T],
+    labels: list[str],
+    workers: int = 1,
+    scheduler: str | None = None,
+    progress: Progress | None = None,
+    connect_timeout_s: float = 10.0,
+    on_result: Callable[[int, R], None] | None = None,
+) -> list[R]:
+    """``fn`` over ``tasks`` where :func:`run_flights` flies (here, local processes or Dask); results in the order
+    of ``tasks``. ``fn`` and the tasks travel to the workers, so ``fn`` is a module-level function; ``labels``
+    (one a task) name them in the progress bar and in errors."""
     if scheduler:
-        return _dask(flights, workers, scheduler, progress, connect_timeout_s, on_result)
-    if workers <= 1 or len(flights) <= 1:
-        out = []
+        return _dask(fn, tasks, labels, workers, scheduler, progress, connect_timeout_s, on_result)
+    if workers <= 1 or len(tasks) <= 1:
+        out: list[R] = []
         t0 = time.perf_counter()
-        for k, f in enumerate(flights):
+        for k, task in enumerate(tasks):
             if progress:
-                progress(k, len(flights), f.label, time.perf_counter() - t0)
+                progress(k, len(tasks), labels[k], time.perf_counter() - t0)
             # in a thread, so that Ctrl-C and SIGTERM reach this one (see companion.flight.interrupt)
-            out.append(interruptible(lambda f=f: fly_one(f), name=f"flight {k}"))
+            out.append(interruptible(lambda task=task: fn(task), name=f"task {k}"))
             if on_result:
                 on_result(k, out[-1])
         if progress:
-            progress(len(flights), len(flights), "done", time.perf_counter() - t0)
+            progress(len(tasks), len(tasks), "done", time.perf_counter() - t0)
         return out
     ctx = multiprocessing.get_context("spawn")
-    pool = ProcessPoolExecutor(max_workers=min(workers, len(flights)), mp_context=ctx, initializer=_ignore_sigint)
-    futures = {pool.submit(fly_one, f): k for k, f in enumerate(flights)}
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx, initializer=_ignore_sigint)
+    futures = {pool.submit(fn, task): k for k, task in enumerate(tasks)}
     try:
-        return _gather(futures, flights, progress, as_completed(futures), on_result)
+        return _gather(futures, labels, progress, as_completed(futures), on_result)
     except BrokenProcessPool as exc:
-        running = [flights[k].label for fut, k in futures.items() if not fut.done() or fut.exception()]
+        running = [labels[k] for fut, k in futures.items() if not fut.done() or fut.exception()]
         raise PoolError(
-            "a worker process died (killed: out of memory?) while flying one of: "
+            "a worker process died (killed: out of memory?) while running one of: "
             + ", ".join(running[: min(workers, len(running)) + 1])
         ) from exc
     except KeyboardInterrupt:
-        # interrupted (Ctrl-C): the flights in the air are abandoned (a campaign flies them again when it
-        # resumes: their rows were never written) and the queued ones cancelled, instead of the pool's exit
-        # waiting for every flight asked for
-        log.warning("interrupted: abandoning %d flights not finished", sum(not f.done() for f in futures))
+        # interrupted (Ctrl-C): the tasks running are abandoned (a campaign runs them again when it resumes:
+        # their results were never kept) and the queued ones cancelled, instead of the pool's exit waiting for
+        # every task asked for
+        log.warning("interrupted: abandoning %d tasks not finished", sum(not f.done() for f in futures))
         for worker in list((getattr(pool, "_processes", None) or {}).values()):
             worker.terminate()
         pool.shutdown(wait=False, cancel_futures=True)
@@ -133,34 +154,38 @@ def _ignore_sigint() -> None:
 
 def _gather(
     futures: dict[Any, int],
-    flights: list[Flight],
+    labels: list[str],
     progress: Progress | None,
     done: Iterable,
-    on_result: Callable[[int, Run], None] | None = None,
-) -> list[Run]:
-    results: list[Run | None] = [None] * len(flights)
+    on_result: Callable[[int, Any], None] | None = None,
+) -> list[Any]:
+    results: list[Any] = [None] * len(labels)
+    finished = [False] * len(labels)
     t0 = time.perf_counter()
     if progress:
-        progress(0, len(flights), "", 0.0)
+        progress(0, len(labels), "", 0.0)
     for n, fut in enumerate(done, start=1):
         k = futures[fut]
         results[k] = fut.result()
+        finished[k] = True
         if on_result:
             on_result(k, results[k])
         if progress:
-            progress(n, len(flights), flights[k].label, time.perf_counter() - t0)
-    assert all(r is not None for r in results)
-    return [r for r in results if r is not None]
+            progress(n, len(labels), labels[k], time.perf_counter() - t0)
+    assert all(finished)
+    return results
 
 
 def _dask(
-    flights: list[Flight],
+    fn: Callable[[Any], Any],
+    tasks: list[Any],
+    labels: list[str],
     workers: int,
     scheduler: str,
     progress: Progress | None,
     timeout_s: float,
-    on_result: Callable[[int, Run], None] | None = None,
-) -> list[Run]:
+    on_result: Callable[[int, Any], None] | None = None,
+) -> list[Any]:
     try:
         from distributed import Client, LocalCluster
         from distributed import as_completed as dask_completed
@@ -180,9 +205,9 @@ def _dask(
             cluster.close()
         raise PoolError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from exc
     try:
-        futs: list[Future] = client.map(fly_one, flights, pure=False)
+        futs: list[Future] = client.map(fn, tasks, pure=False)
         index = {f: k for k, f in enumerate(futs)}
-        return _gather(index, flights, progress, dask_completed(futs), on_result)
+        return _gather(index, labels, progress, dask_completed(futs), on_result)
     finally:
         client.close()
         if cluster is not None:
