@@ -22,24 +22,24 @@ import numpy as np
 
 from companion import bench
 from companion.model.mission import Mission
-from companion.planning import sca
+from companion.planning.sca import convex
 
 
-def recorded(mission: Mission, intervals: int, replans: int) -> list[tuple[sca.ConvexSubproblem, dict]]:
+def recorded(mission: Mission, intervals: int, replans: int) -> list[tuple[convex.ConvexSubproblem, dict]]:
     """The solver inputs of every coarse-grid subproblem of ``intervals`` the bench's warm loop solves."""
-    out: list[tuple[sca.ConvexSubproblem, dict]] = []
-    solve = sca.ConvexSubproblem.solve
+    out: list[tuple[convex.ConvexSubproblem, dict]] = []
+    solve = convex.ConvexSubproblem.solve
 
     def recording(self, sp, x0, solvers=None):
         if self.n == intervals and self.config.interval_slots > 1:
             out.append((self, self.solver_inputs(sp, x0)))
         return solve(self, sp, x0, solvers)
 
-    sca.ConvexSubproblem.solve = recording
+    convex.ConvexSubproblem.solve = recording
     try:
         bench.run(mission, "cfc-sca-fast", max_replans=replans)
     finally:
-        sca.ConvexSubproblem.solve = solve
+        convex.ConvexSubproblem.solve = solve
     return out
 
 

@@ -24,8 +24,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from companion.model.mission import Mission  # noqa: E402
-from companion.planning import sca  # noqa: E402
 from companion.planning.planners import PlannerKind  # noqa: E402
+from companion.planning.sca import convex  # noqa: E402
 from sim.evaluation.evaluate import fly  # noqa: E402
 
 
@@ -42,17 +42,17 @@ class _Timings:
         self.on = False
 
     def install(self) -> None:
-        sub = sca.ConvexSubproblem
+        sub = convex.ConvexSubproblem
         init, function, solve = sub.__init__, sub._function, sub.solve
         timings = self
 
-        def timed_init(prob: sca.ConvexSubproblem, *args: Any, **kwargs: Any) -> None:
+        def timed_init(prob: convex.ConvexSubproblem, *args: Any, **kwargs: Any) -> None:
             t0 = time.process_time()
             init(prob, *args, **kwargs)
             if timings.on:
                 timings.builds[prob.solvers[0]].append(time.process_time() - t0)
 
-        def timed_function(prob: sca.ConvexSubproblem, solver: str) -> Any:
+        def timed_function(prob: convex.ConvexSubproblem, solver: str) -> Any:
             new = solver not in prob._functions
             t0 = time.process_time()
             out = function(prob, solver)
@@ -60,16 +60,16 @@ class _Timings:
                 timings.builds[solver].append(time.process_time() - t0)
             return out
 
-        def timed_solve(prob: sca.ConvexSubproblem, *args: Any, **kwargs: Any) -> sca.SubSolution:
+        def timed_solve(prob: convex.ConvexSubproblem, *args: Any, **kwargs: Any) -> convex.SubSolution:
             t0 = time.process_time()
             out = solve(prob, *args, **kwargs)
             if timings.on:
                 timings.solves[out.status.split(":")[0]].append(time.process_time() - t0)
             return out
 
-        sca.ConvexSubproblem.__init__ = timed_init  # type: ignore[method-assign]
-        sca.ConvexSubproblem._function = timed_function  # type: ignore[method-assign]
-        sca.ConvexSubproblem.solve = timed_solve  # type: ignore[method-assign]
+        convex.ConvexSubproblem.__init__ = timed_init  # type: ignore[method-assign]
+        convex.ConvexSubproblem._function = timed_function  # type: ignore[method-assign]
+        convex.ConvexSubproblem.solve = timed_solve  # type: ignore[method-assign]
 
 
 def measure(mission: Mission, planner: str) -> dict[str, Any]:

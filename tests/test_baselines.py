@@ -11,9 +11,9 @@ from conftest import MISSIONS
 
 from companion.model.kinematics import KinematicState, rollout
 from companion.model.mission import Mission
-from companion.planning import dwa_kernel
 from companion.planning.astar import astar, blocked_grid
-from companion.planning.dwa import DwaConfig, DwaPlanner, _offsets, dock, window
+from companion.planning.dwa import kernel
+from companion.planning.dwa.planner import DwaConfig, DwaPlanner, _offsets, dock, window
 from companion.planning.obstacles import clearance_m
 from companion.planning.scene import PlanRequest
 
@@ -134,7 +134,7 @@ def test_dwa_candidate_rollouts_agree_with_the_kinematic_rollout() -> None:
     per, steps = round(cfg.control_period_s / dt), round(cfg.horizon_s / dt)
     start = KinematicState(np.array([10.0, -5.0, 20.0]), np.array([3.0, 1.0, -0.5]), np.array([1.0, -2.0, 0.5]))
     targets = window(start.acceleration_m_s2, cfg, m.uav.max_accel_m_s2)
-    pos, vel = dwa_kernel.rollouts(
+    pos, vel = kernel.rollouts(
         start.position_m, start.velocity_m_s, start.acceleration_m_s2, targets, cfg.control_period_s, dt, steps
     )
     jerk = (targets - start.acceleration_m_s2) / cfg.control_period_s

@@ -13,8 +13,8 @@ from conftest import MISSIONS
 from companion.model import radio
 from companion.model.kinematics import KinematicState, rollout
 from companion.model.mission import Mission
-from companion.planning import dwa_kernel
-from companion.planning.dwa import DwaPlanner, _offsets, window
+from companion.planning.dwa import kernel
+from companion.planning.dwa.planner import DwaPlanner, _offsets, window
 from companion.planning.obstacles import clearance_m, clearance_xyz_m
 from companion.planning.scene import PlanRequest
 
@@ -32,8 +32,7 @@ def test_the_kernels_rate_is_the_channel_models(alpha: float, jammers: int) -> N
     node_w = 0.3
     expected = radio.expected_rate_bps(ch, uav, node, node_w, jam, jam_w)
     got = [
-        dwa_kernel.rate_bps(*uav[k], node[k], node_w, jam[k], jam_w, dwa_kernel.Link.from_channel(ch))
-        for k in range(len(uav))
+        kernel.rate_bps(*uav[k], node[k], node_w, jam[k], jam_w, kernel.Link.from_channel(ch)) for k in range(len(uav))
     ]
     np.testing.assert_allclose(got, expected, rtol=1e-12, atol=0)
     assert np.ptp(expected) > 1e3  # near and far points: the rate spans a range
@@ -46,10 +45,10 @@ def test_the_kernels_clearance_is_the_obstacle_models() -> None:
     rng = np.random.default_rng(5)
     pts = rng.uniform([-50.0, -50.0, 0.0], [250.0, 250.0, 80.0], (2000, 3))
     expected = clearance_m(pts, m.obstacles, m.planner.safe_distance_m)
-    got = [dwa_kernel.clearance_m(*p, obstacles, m.planner.safe_distance_m) for p in pts]
+    got = [kernel.clearance_m(*p, obstacles, m.planner.safe_distance_m) for p in pts]
     np.testing.assert_allclose(got, expected, rtol=0, atol=1e-9)
     assert (expected < 0).any() and (expected > 0).any()
-    assert dwa_kernel.clearance_m(1.0, 2.0, 3.0, np.zeros((0, 4)), 5.0) == np.inf
+    assert kernel.clearance_m(1.0, 2.0, 3.0, np.zeros((0, 4)), 5.0) == np.inf
 
 
 def _numpy_choice(planner: DwaPlanner, req: PlanRequest, s: KinematicState, goal: np.ndarray, t: float, node: int):
@@ -61,7 +60,7 @@ def _numpy_choice(planner: DwaPlanner, req: PlanRequest, s: KinematicState, goal
     steps = round(cfg.horizon_s / dt)
     cands = window(s.acceleration_m_s2, cfg, u.max_accel_m_s2)
     period = cfg.control_period_s
-    pos, vel = dwa_kernel.rollouts(s.position_m, s.velocity_m_s, s.acceleration_m_s2, cands, period, dt, steps)
+    pos, vel = kernel.rollouts(s.position_m, s.velocity_m_s, s.acceleration_m_s2, cands, period, dt, steps)
     jerk = (cands - s.acceleration_m_s2) / period
     speed = np.sqrt((vel**2).sum(axis=1)).max(axis=1)
     (x0, y0), (x1, y1) = u.geofence_m
@@ -114,12 +113,12 @@ def test_the_kernel_chooses_the_numpy_dwas_best_candidate(name: str) -> None:
         goal[2] = u.min_alt_m + 10.0
         cands, best, score, fell_back = _numpy_choice(planner, req, s, goal, t, node)
         times = t + dt * np.arange(0, steps + 1)
-        got = dwa_kernel.choose(
+        got = kernel.choose(
             s.position_m, s.velocity_m_s, s.acceleration_m_s2, cands, cfg.control_period_s, dt, steps, limits,
             obstacles, goal, float(np.linalg.norm(goal - s.position_m)), weights, True,
             np.ascontiguousarray(req.node_positions_m(times)[1:, node]), float(req.node_power_w[node]),
             req.jammer_positions_m(times)[1:], np.asarray(req.jammer_power_w, dtype=float),
-            dwa_kernel.Link.from_channel(req.channel),
+            kernel.Link.from_channel(req.channel),
         )  # fmt: skip
         fallbacks += fell_back
         # the same candidate, or one whose numpy score ties the best to rounding
@@ -134,7 +133,7 @@ def test_the_kernel_advances_the_state_as_the_kinematic_rollout_of_its_commands(
     cfg, dt = planner.cfg, m.planner.slot_s
     per, steps = round(cfg.control_period_s / dt), round(cfg.horizon_s / dt)
     limits, weights, obstacles = planner._kernel_args()
-    fixed = dwa_kernel.Fixed(
+    fixed = kernel.Fixed(
         cfg.control_period_s, dt, steps, per, _offsets(cfg), m.uav.min_alt_m + 10.0, np.asarray(m.uav.end_m, float),
         cfg.dock_distance_m, 1.5, cfg.max_duration_s,
     )  # fmt: skip
@@ -152,12 +151,12 @@ def test_the_kernel_advances_the_state_as_the_kinematic_rollout_of_its_commands(
     position, velocity, accel = (np.array(x, dtype=float) for x in (s.position_m, s.velocity_m_s, s.acceleration_m_s2))
     remaining = np.maximum(req.remaining_bits.astype(float), 0.0)
     jerks = np.empty((periods, 3))
-    done, t, stop = dwa_kernel.run(
+    done, t, stop = kernel.run(
         position, velocity, accel, 0.0, 0.0, remaining, np.arange(len(m.nodes)), nodes,
         np.asarray(req.node_power_w, float), jam, np.asarray(req.jammer_power_w, float), fixed, limits, obstacles,
-        weights, dwa_kernel.Link.from_channel(req.channel), jerks,
+        weights, kernel.Link.from_channel(req.channel), jerks,
     )  # fmt: skip
-    assert (done, stop) == (periods, dwa_kernel.RAN_OUT)
+    assert (done, stop) == (periods, kernel.RAN_OUT)
     assert t == pytest.approx(periods * per * dt)
     assert np.abs(jerks).max() > 1.0  # it moved
     # period after period, exactly the kinematic rollout of each period's command from the state before it

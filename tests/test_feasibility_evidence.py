@@ -10,8 +10,14 @@ from conftest import MISSIONS
 
 from companion.model.mission import Mission
 from companion.model.motion import ConstantVelocity, Static
-from companion.planning.feasibility import GRID_HALF_M, infeasible_reasons, node_bounds
-from companion.planning.planners import FEASIBILITY_HORIZON_S, _evidence, _moves
+from companion.planning.feasibility import (
+    FEASIBILITY_HORIZON_S,
+    GRID_HALF_M,
+    evidence,
+    infeasible_reasons,
+    moves,
+    node_bounds,
+)
 from companion.planning.prediction import Track, TrackPrediction
 from companion.planning.scene import PlanRequest
 
@@ -42,11 +48,11 @@ def test_a_jammer_that_moves_is_no_evidence_for_good_and_one_that_stays_is() -> 
     req = PlanRequest.initial(mission)
     node_m = np.asarray(mission.nodes[0].position_m, dtype=float)
     jammer_m = np.asarray(mission.jammers[0].position_m, dtype=float)
-    assert _evidence(req) and _evidence(req)[0].startswith("n1: the best achievable rate")
+    assert evidence(req) and evidence(req)[0].startswith("n1: the best achievable rate")
     along = (3.0, 0.0, 0.0)
     together = replace(req, nodes=(ConstantVelocity(node_m, along),), jammers=(ConstantVelocity(jammer_m, along),))
     assert infeasible_reasons(together, FEASIBILITY_HORIZON_S)  # the prediction shows it, with the jammer
-    assert _evidence(together) == []
+    assert evidence(together) == []
     noise = TrackPrediction(Track(jammer_m, np.array([0.05, -0.03, 0.0]), np.diag([4.0] * 3 + [0.09] * 3), 0.0, 40))
-    assert not _moves(noise, 0.0, FEASIBILITY_HORIZON_S) and _moves(together.jammers[0], 0.0, 10.0)
-    assert _evidence(replace(req, jammers=(noise,)))
+    assert not moves(noise, 0.0, FEASIBILITY_HORIZON_S) and moves(together.jammers[0], 0.0, 10.0)
+    assert evidence(replace(req, jammers=(noise,)))

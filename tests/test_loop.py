@@ -17,9 +17,9 @@ from conftest import MISSIONS
 from companion.flight.executor import DeterministicLatency, Latency, RequestKind, ThreadedExecutor, VirtualExecutor
 from companion.flight.loop import LoopConfig
 from companion.model.mission import Mission
-from companion.planning import sca
 from companion.planning.plan import Plan
 from companion.planning.planners import Planner, make_planner
+from companion.planning.sca import convex
 from companion.planning.scene import PlanRequest
 from sim.evaluation.evaluate import Run, fly
 from sim.px4.vehicle import VehicleParams
@@ -125,17 +125,17 @@ def _own_reference() -> Mission:
     return replace(mission, planner=replace(mission.planner, safe_distance_m=mission.planner.safe_distance_m + 0.01))
 
 
-def _fresh_reference() -> tuple[Mission, PlanRequest, Planner, sca.ScaConfig, list[int], list[int]]:
+def _fresh_reference() -> tuple[Mission, PlanRequest, Planner, convex.ScaConfig, list[int], list[int]]:
     """A new process's start on :func:`_own_reference`: its request, a planner with nothing built, the first
     plan's grid, and the ladder sizes below its search's lower end and those from it up to its plan's (50
     intervals of 1 s)."""
     mission = _own_reference()
     req = PlanRequest.initial(mission, oracle=True)
-    sca.forget_built()
+    convex.forget_built()
     planner = make_planner("cfc-sca-fast", mission)
     cfg = planner.cold_grid(req)
-    sizes = sca.ladder_sizes(50)
-    lowest = sca.ladder_size(math.floor(45.79 / (cfg.interval_slots * mission.planner.slot_s)) - 1)
+    sizes = convex.ladder_sizes(50)
+    lowest = convex.ladder_size(math.floor(45.79 / (cfg.interval_slots * mission.planner.slot_s)) - 1)
     return mission, req, planner, cfg, [n for n in sizes if n < lowest], [n for n in sizes if n >= lowest]
 
 
@@ -145,19 +145,19 @@ def test_the_replan_ladder_is_built_between_requests_and_a_request_waits_for_one
         assert below and above == [50]
         ex = VirtualExecutor(planner, latency)
         ex.start(req, 0.0)  # the build before flight: no size below the search's lower end
-        assert [n for n in below + above if sca.is_built(mission, n, cfg)] == above
+        assert [n for n in below + above if convex.is_built(mission, n, cfg)] == above
         ex.submit(RequestKind.FIRST, req, None, 0.0)
         ready_s = ex.next_ready_s()
         assert ready_s is not None
         (first,) = ex.collect(ready_s)
         assert first.plan is not None and first.plan.usable
-        assert not any(sca.is_built(mission, n, cfg) for n in below)  # nor during the first plan
+        assert not any(convex.is_built(mission, n, cfg) for n in below)  # nor during the first plan
         # a warm replan asked just after the first plan's solve ended waits for the one build begun by then,
         # the largest size deferred (measured); the fixed rule charges the builds nothing, so all of them are done
         ex.submit(RequestKind.WARM, req, first.plan, ready_s + 1e-3)
         (warm,) = ex.collect(ex.next_ready_s())
         assert warm.plan is not None
-        built = [n for n in below if sca.is_built(mission, n, cfg)]
+        built = [n for n in below if convex.is_built(mission, n, cfg)]
         if latency is Latency.MEASURED:
             assert built == [below[-1]]
             assert warm.latency_s > warm.plan.solve_time_s + 0.01
@@ -168,7 +168,7 @@ def test_the_replan_ladder_is_built_between_requests_and_a_request_waits_for_one
         later_s = ready_s + 100.0
         ex.submit(RequestKind.WARM, req, first.plan, later_s)
         (last,) = ex.collect(ex.next_ready_s())
-        assert all(sca.is_built(mission, n, cfg) for n in below)
+        assert all(convex.is_built(mission, n, cfg) for n in below)
         if latency is Latency.MEASURED:
             assert last.plan is not None and last.latency_s <= last.plan.solve_time_s + 0.05
         else:
@@ -179,11 +179,11 @@ def test_what_the_build_before_flight_defers_is_built_before_a_first_plan_asked_
     mission, req, planner, cfg, below, above = _fresh_reference()
     ex = VirtualExecutor(planner, Latency.MEASURED)
     ex.start(req, 0.0)
-    upper = [n for n in sca.ladder_sizes(100) if n > above[-1]][:1]  # the search's upper end: 67 intervals
-    assert not any(sca.is_built(mission, n, cfg) for n in below + upper)  # deferred
+    upper = [n for n in convex.ladder_sizes(100) if n > above[-1]][:1]  # the search's upper end: 67 intervals
+    assert not any(convex.is_built(mission, n, cfg) for n in below + upper)  # deferred
     ex.submit(RequestKind.FIRST, req, None, 60.0)  # asked a minute after the start: every deferred build is done
     (first,) = ex.collect(ex.next_ready_s())
-    assert all(sca.is_built(mission, n, cfg) for n in below + upper)
+    assert all(convex.is_built(mission, n, cfg) for n in below + upper)
     assert first.plan is not None and first.plan.usable
     assert first.latency_s <= first.plan.solve_time_s + 0.05  # it waited for none of them
 
@@ -195,13 +195,13 @@ def test_the_solvers_deferred_for_a_first_plan_are_not_built_after_it(monkeypatc
     came meanwhile would wait for)."""
     mission, req, planner, cfg, below, _ = _fresh_reference()
     built: list[tuple[int, str]] = []
-    build_solver = sca.ConvexSubproblem.build_solver
+    build_solver = convex.ConvexSubproblem.build_solver
 
     def spy(self, solver):
         built.append((self.n, solver))
         return build_solver(self, solver)
 
-    monkeypatch.setattr(sca.ConvexSubproblem, "build_solver", spy)
+    monkeypatch.setattr(convex.ConvexSubproblem, "build_solver", spy)
     ex = VirtualExecutor(planner, Latency.MEASURED)
     ex.start(req, 0.0)
     ex.submit(RequestKind.FIRST, req, None, 0.0)
@@ -212,7 +212,7 @@ def test_the_solvers_deferred_for_a_first_plan_are_not_built_after_it(monkeypatc
     ex.submit(RequestKind.WARM, req, first.plan, ready_s + 100.0)  # long after: every deferred build is done
     (warm,) = ex.collect(ex.next_ready_s())
     assert warm.plan is not None
-    assert all(sca.is_built(mission, n, cfg) for n in below)
+    assert all(convex.is_built(mission, n, cfg) for n in below)
     assert built == []
 
     # asked a minute after the start, the first plan comes after the IPOPT was built in the idle time
@@ -222,7 +222,7 @@ def test_the_solvers_deferred_for_a_first_plan_are_not_built_after_it(monkeypatc
     ex.submit(RequestKind.FIRST, req, None, 60.0)
     (first,) = ex.collect(ex.next_ready_s())
     assert first.plan is not None and first.plan.usable
-    assert built and {solver for _, solver in built} == {sca.IPOPT_IMPROVE}
+    assert built and {solver for _, solver in built} == {convex.IPOPT_IMPROVE}
 
 
 def test_the_threaded_worker_builds_the_replan_ladder_after_the_first_plan() -> None:
@@ -236,10 +236,10 @@ def test_the_threaded_worker_builds_the_replan_ladder_after_the_first_plan() -> 
         results += ex.collect(time.time())
         time.sleep(0.01)
     assert results and results[0].plan is not None and results[0].plan.usable
-    while not all(sca.is_built(mission, n, cfg) for n in below) and time.time() < deadline:
+    while not all(convex.is_built(mission, n, cfg) for n in below) and time.time() < deadline:
         time.sleep(0.05)
     ex.stop()
-    assert all(sca.is_built(mission, n, cfg) for n in below)
+    assert all(convex.is_built(mission, n, cfg) for n in below)
     # the worker ends once stopped (the process may then exit: one that exits under a CasADi build aborts)
     assert ex.wait(60.0)
     assert not ex.busy
@@ -436,8 +436,7 @@ class Owing(Stuck):
     def replan(self, req: PlanRequest, previous: Plan) -> Plan:
         from dataclasses import replace
 
-        from companion.planning.planners import fallback
-        from companion.planning.sca import SolveStatus
+        from companion.planning.plan import SolveStatus, fallback
 
         if len(self.statuses) < self.improved:
             plan = replace(fallback(previous, req, 0.0, "test"), status=SolveStatus.IMPROVED, detail="test: short")

@@ -15,22 +15,19 @@ from conftest import MISSIONS, mission_dict
 from companion.model.mission import Mission, VisitingOrder
 from companion.planning.corridor import build_legs, visit_order
 from companion.planning.kinematic import kinematic_limit
-from companion.planning.planners import (
+from companion.planning.plan import SolveStatus, fallback
+from companion.planning.planners import PLANNERS, Planner, cold_replan, make_planner
+from companion.planning.sca.convex import ConvexSubproblem, intervals_for
+from companion.planning.sca.grids import FAST_GRID
+from companion.planning.sca.horizons import capped
+from companion.planning.sca.planner import (
     COLD_REPLAN_TOLERANCE,
-    FAST_GRID,
     IMPROVEMENT,
     LONG_GRID_AFTER_S,
-    PLANNERS,
     SHORTEN_EVERY,
     SHORTEN_EVERY_MAX,
     CfcScaPlanner,
-    Planner,
-    _capped,
-    cold_replan,
-    fallback,
-    make_planner,
 )
-from companion.planning.sca import ConvexSubproblem, SolveStatus, intervals_for
 from companion.planning.scene import PlanRequest
 
 REFERENCE = MISSIONS / "reference.toml"
@@ -348,24 +345,24 @@ def test_a_process_keeps_the_builds_of_its_last_missions_only(reference: Mission
     import gc
     import weakref
 
-    from companion.planning import sca
+    from companion.planning.sca import convex
 
-    sca.forget_built()  # as a new process starts: what earlier tests of this worker built does not count
-    cfg = sca.ScaConfig(interval_slots=10)
+    convex.forget_built()  # as a new process starts: what earlier tests of this worker built does not count
+    cfg = convex.ScaConfig(interval_slots=10)
     missions = [
         replace(reference, planner=replace(reference.planner, safe_distance_m=10.0 + k)) for k in range(3)
     ]  # three shapes: safe_distance_m is part of what a build depends on
-    first = sca.subproblem(missions[0], 6, cfg)
-    assert sca.subproblem(missions[0], 6, cfg) is first  # built once
+    first = convex.subproblem(missions[0], 6, cfg)
+    assert convex.subproblem(missions[0], 6, cfg) is first  # built once
     gone = weakref.ref(first)
-    second = sca.subproblem(missions[1], 6, cfg)
+    second = convex.subproblem(missions[1], 6, cfg)
     del first
     gc.collect()
     assert gone() is not None  # two missions are kept
-    sca.subproblem(missions[2], 6, cfg)
+    convex.subproblem(missions[2], 6, cfg)
     gc.collect()
     assert gone() is None  # the oldest was freed
-    assert sca.subproblem(missions[1], 6, cfg) is second
+    assert convex.subproblem(missions[1], 6, cfg) is second
 
 
 def test_a_first_plan_after_the_idle_builds_builds_no_solver_and_its_improving_ipopt_is_capped(
@@ -376,9 +373,9 @@ def test_a_first_plan_after_the_idle_builds_builds_no_solver_and_its_improving_i
     the idle time; creating it took 0.15 s of this plan), and those tries stop at ``improve_max_iter``, not at
     the cap of the IPOPT that a search's probes hand over to (the direct seed's try at 50 intervals runs to it)."""
     from companion.flight import plancache
-    from companion.planning import sca
+    from companion.planning.sca import convex
 
-    sca.forget_built()  # as a new process starts
+    convex.forget_built()  # as a new process starts
     planner = make_planner("cfc-sca-fast", reference)
     req = PlanRequest.initial(reference, oracle=True)
     plancache.prepare(planner, req)
@@ -394,7 +391,7 @@ def test_a_first_plan_after_the_idle_builds_builds_no_solver_and_its_improving_i
 
     def spy_solve(self, sp, x0, solvers=None):
         sol = solve(self, sp, x0, solvers)
-        if solvers == [sca.IPOPT_IMPROVE]:
+        if solvers == [convex.IPOPT_IMPROVE]:
             improving.append(sol.iterations)
         return sol
 
@@ -416,14 +413,14 @@ def test_the_search_gallops_up_to_the_horizon_the_bisection_down_finds(
     """Two ways to the minimum-time horizon agree: galloping up from where the fastest path falls short of the
     data, and bisecting down from the seeds' horizons; the first probes no horizon past twice the fastest
     path's, the second none past the shorter seed's (Algorithm 1's initial path or the direct one)."""
-    from companion.planning import planners
     from companion.planning.corridor import direct_initial_path
     from companion.planning.obstacles import correct
-    from companion.planning.sca import intervals_for
+    from companion.planning.sca import planner as sca_planner
+    from companion.planning.sca.convex import intervals_for
 
     req = PlanRequest.initial(reference, oracle=True)
     up = make_planner("cfc-sca-fast", reference).plan(req)
-    monkeypatch.setattr(planners, "GALLOP", ())
+    monkeypatch.setattr(sca_planner, "GALLOP", ())
     down = make_planner("cfc-sca-fast", reference).plan(req)
     assert up.usable and down.usable
     assert up.mission_time_s == pytest.approx(down.mission_time_s, abs=1e-6)
@@ -431,7 +428,7 @@ def test_the_search_gallops_up_to_the_horizon_the_bisection_down_finds(
     limit_s = up.kinematic_limit_s
     assert limit_s is not None and not any(p[2] for p in up.probes[:1])  # the fastest path alone is short of data
     assert max(p[0] for p in up.probes) * slot_s <= 2.0 * limit_s + 1.0
-    coarse = planners.FAST_GRID
+    coarse = FAST_GRID
     seeds = [
         intervals_for(k * slot_s, reference, coarse)
         for k in (down.paper_slots, correct(direct_initial_path(req), req).slots)
@@ -466,9 +463,9 @@ def test_a_cold_replan_in_flight_stops_within_its_tolerance_of_the_full_search(r
 
 def test_warm_attempts_capped_at_the_time_left() -> None:
     # horizons past the cap become one attempt at the cap, in the first one's place, with the most SCA steps
-    assert _capped([(9, 1), (10, 1), (11, 2), (12, 3)], 10) == [(9, 1), (10, 3)]
-    assert _capped([(10, 1), (11, 2), (12, 3)], 20) == [(10, 1), (11, 2), (12, 3)]
-    assert _capped([(4, 1), (5, 2)], 1) == [(1, 2)]
+    assert capped([(9, 1), (10, 1), (11, 2), (12, 3)], 10) == [(9, 1), (10, 3)]
+    assert capped([(10, 1), (11, 2), (12, 3)], 20) == [(10, 1), (11, 2), (12, 3)]
+    assert capped([(4, 1), (5, 2)], 1) == [(1, 2)]
 
 
 @pytest.mark.slow
@@ -540,11 +537,11 @@ def test_the_longest_horizon_lands_on_a_ladder_size_only_where_that_gives_up_lit
     """Known answers on the coarse grid (1 s intervals): 300 s left is just past the ladder's 297 intervals, whose
     next size is 401, so the search stops at 297 (1 % of the time given up); 40 s stays 40 (the size below, 37,
     would give up 7.5 %); 165 s is 163, 220.5 s is 220 (a ladder size, the last interval not whole)."""
-    from companion.planning.planners import FAST_GRID, LONGEST_SLACK, _longest
-    from companion.planning.sca import ladder_sizes
+    from companion.planning.sca.convex import ladder_sizes
+    from companion.planning.sca.horizons import LONGEST_SLACK, longest
 
     req = PlanRequest.initial(reference)
-    got = {left_s: _longest(replace(req, max_duration_s=left_s), FAST_GRID) for left_s in (300.0, 40.0, 165.0, 220.5)}
+    got = {left_s: longest(replace(req, max_duration_s=left_s), FAST_GRID) for left_s in (300.0, 40.0, 165.0, 220.5)}
     assert got == {300.0: 297, 40.0: 40, 165.0: 163, 220.5: 220}
     assert 297 in ladder_sizes(297) and 401 in ladder_sizes(300) and 0.01 < LONGEST_SLACK < 0.075
 

@@ -43,10 +43,9 @@ from companion.flight.stream import StreamThread
 from companion.model.kinematics import KinematicState
 from companion.model.mission import Mission
 from companion.model.motion import TimeShifted, truth_models
-from companion.planning.plan import Plan
+from companion.planning.plan import Plan, SolveStatus
 from companion.planning.planners import Planner
 from companion.planning.safety import violations
-from companion.planning.sca import SolveStatus
 from companion.planning.scene import PlanRequest
 
 log = logging.getLogger(__name__)

@@ -13,12 +13,16 @@ infeasible, and the verdict says which, when and where, with the numbers.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import logging
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from companion.model import radio
-from companion.planning.scene import PlanRequest
+from companion.model.motion import MotionModel, Static
+from companion.planning.scene import DEFAULT_MAX_DURATION_S, PlanRequest
+
+log = logging.getLogger(__name__)
 
 GRID_HALF_M = 200.0
 GRID_STEP_M = 10.0
@@ -119,3 +123,58 @@ def node_bounds(req: PlanRequest, horizon_s: float) -> list[NodeBound]:
 def infeasible_reasons(req: PlanRequest, horizon_s: float) -> list[str]:
     """Why the mission cannot be completed from ``req`` within ``horizon_s`` (empty: not shown infeasible)."""
     return [b.reason() for b in node_bounds(req, horizon_s) if not b.feasible]
+
+
+#: How far ahead a failed plan looks for evidence that the mission cannot be done: the companion's default time
+#: limit, not the time a flight has left (``PlanRequest.max_duration_s``). The evidence is on the predicted
+#: motion, and a shorter look on a constant-velocity extrapolation showed a node short of data that the flight
+#: could have reached (random-1-0042 over 300 s: "n4: at most 165.5 kbit"; feasible on the true motion), and the
+#: flight ended on it.
+FEASIBILITY_HORIZON_S = DEFAULT_MAX_DURATION_S
+#: Where a jammer that moves is put (ENU m) to ask whether the evidence against a mission is its doing alone.
+AWAY_M = (1.0e9, 1.0e9, 0.0)
+
+
+def evidence(req: PlanRequest) -> list[str]:
+    """Why the mission cannot be done from ``req`` (empty: not shown), on the predicted motion and, when that
+    shows it, on every node and jammer held where it is predicted now too: a failed first plan ends the flight
+    on this, and a constant-velocity extrapolation over the horizon can carry a node out of reach that the flight
+    would find (random-1-0042: "n1: the best achievable rate over the horizon is 0 bps"; feasible on the true
+    motion). Evidence that holds both ways is kept."""
+    horizon_s = max(req.max_duration_s, FEASIBILITY_HORIZON_S)
+    why = infeasible_reasons(req, horizon_s)
+    if not why:
+        return why
+    now = np.array([req.t0_s])
+    held = replace(
+        req,
+        nodes=tuple(Static(m.position_m(now)[0]) for m in req.nodes),
+        jammers=tuple(Static(m.position_m(now)[0]) for m in req.jammers),
+    )
+    if not infeasible_reasons(held, horizon_s):
+        log.info("no evidence with the world held as it is now: %s on the prediction alone", "; ".join(why))
+        return []
+    # a jammer that moves leaves: evidence it alone makes is for now, not for good (random-1-0146: "n5: the best
+    # achievable rate over the horizon is 536 bps" while the looping jammer j2 passed n5, 107-179 s; on the true
+    # motion n5 cleared r_min before and after)
+    moving = [moves(m, req.t0_s, horizon_s) for m in req.jammers]
+    if any(moving):
+        away = tuple(Static(AWAY_M) if go else m for m, go in zip(held.jammers, moving, strict=True))
+        if not infeasible_reasons(replace(held, jammers=away), horizon_s):
+            log.info("no evidence without the jammers that move: %s while they are where they are", "; ".join(why))
+            return []
+    return why
+
+
+def moves(model: MotionModel, t0_s: float, horizon_s: float) -> bool:
+    """Whether a node's or jammer's motion model moves over ``horizon_s`` from ``t0_s``: its predicted position
+    leaves a metre of where it is now, and (a track) its own 3 σ horizontal uncertainty there too (a static jammer's
+    track has a velocity estimate that is noise)."""
+    t = t0_s + np.linspace(0.0, horizon_s, 31)
+    pos = model.position_m(t)
+    gone_m = np.linalg.norm(pos[:, :2] - pos[0, :2], axis=1)
+    if hasattr(model, "covariance_m2"):
+        cov = model.covariance_m2(t)[:, :2, :2]
+        sigma_m = np.sqrt(np.linalg.eigvalsh(cov)[:, -1])
+        return bool(np.any((gone_m > 1.0) & (gone_m > 3.0 * sigma_m)))
+    return bool(np.any(gone_m > 1.0))

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from enum import Enum
 from typing import Any
 
 import numpy as np
@@ -11,7 +12,6 @@ from companion.model import radio
 from companion.model.kinematics import Trajectory, rest_to_rest_time_s
 from companion.model.mission import Mission
 from companion.planning import uncertainty
-from companion.planning.sca import SolveStatus
 from companion.planning.scene import PlanRequest
 
 
@@ -53,6 +53,18 @@ def lower_bound_s(mission: Mission) -> float:
     u = mission.uav
     d = float(np.linalg.norm(np.asarray(u.end_m) - np.asarray(u.start_m)))
     return rest_to_rest_time_s(d, u.max_speed_m_s, u.max_accel_m_s2)
+
+
+class SolveStatus(Enum):
+    """What a plan is: how the planner ended, or the previous plan kept (``fallback``)."""
+
+    OPTIMAL = "optimal"
+    FEASIBLE = "feasible"
+    #: a warm replan that passes the independent check of the limits but is still short of data, and closer to
+    #: collecting it than the plan it replaces (under the same predictions): flown, as the old plan would be worse
+    IMPROVED = "improved"
+    FALLBACK = "fallback"
+    FAILED = "failed"
 
 
 @dataclass(frozen=True)
@@ -126,3 +138,22 @@ class Plan:
                 {"horizon_s": k * tr.slot_s, "grid_s": g * tr.slot_s, "feasible": ok} for k, g, ok in self.probes
             ],
         }
+
+
+def fallback(previous: Plan, req: PlanRequest, solve_time_s: float, why: str) -> Plan:
+    """The previous plan from ``req.t0_s`` on, flagged ``fallback``."""
+    elapsed = req.t0_s - previous.t0_s
+    k0 = round(elapsed / previous.trajectory.slot_s) if previous.trajectory.slots else 0
+    k0 = min(max(k0, 0), previous.trajectory.slots)
+    tr = previous.trajectory
+    shifted = Trajectory(
+        tr.t_s[k0:] - tr.t_s[k0], tr.position_m[k0:], tr.velocity_m_s[k0:], tr.acceleration_m_s2[k0:], tr.jerk_m_s3[k0:]
+    )
+    return replace(
+        previous,
+        status=SolveStatus.FALLBACK,
+        trajectory=shifted,
+        t0_s=previous.t0_s + tr.t_s[k0],
+        solve_time_s=solve_time_s,
+        detail=f"kept previous plan: {why}",
+    )

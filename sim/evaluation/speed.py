@@ -35,9 +35,10 @@ TARGETS: dict[str, tuple[float, float, bool]] = {
 
 def forget_process_caches() -> None:
     """Drop what this process built or computed, as a new process would start (the disk cache stays)."""
-    from companion.planning import kinematic, sca
+    from companion.planning import kinematic
+    from companion.planning.sca import convex
 
-    sca.forget_built()
+    convex.forget_built()
     kinematic.forget()
 
 

@@ -16,7 +16,7 @@ its own decisions out to the end with the predicted world, so a ``dwa`` plan is
 a full trajectory like the others; near the end a least-norm jerk sequence
 brings it exactly to rest at end_m.
 
-Each period's window, rollouts, limits and score are one compiled call (:mod:`companion.planning.dwa_kernel`,
+Each period's window, rollouts, limits and score are one compiled call (:mod:`companion.planning.dwa.kernel`,
 numba), and a call decides up to ``PERIODS_PER_CALL`` periods with their predictions asked for at once: the
 same plans to the last bit as the numpy DWA it replaced (47 missions), 3–5× faster.
 
@@ -37,10 +37,9 @@ import numpy as np
 
 from companion.model.kinematics import KinematicState, rollout, transition
 from companion.model.mission import Mission
-from companion.planning import dwa_kernel
 from companion.planning.corridor import collection_altitude_m, tour
-from companion.planning.plan import Plan, expected_bits, remaining_lower_bound_s
-from companion.planning.sca import SolveStatus
+from companion.planning.dwa import kernel
+from companion.planning.plan import Plan, SolveStatus, expected_bits, remaining_lower_bound_s
 from companion.planning.scene import PlanRequest
 
 DOCK_SPEED_M_S = 1.5  # the end is docked from within dock_distance_m when slower than this
@@ -77,8 +76,8 @@ def _offsets(cfg: DwaConfig) -> np.ndarray:
 
 
 def window(accel: np.ndarray, cfg: DwaConfig, max_accel: float) -> np.ndarray:
-    """Target accelerations (C, 3) reachable in one period with |a| ≤ a_max (:func:`dwa_kernel.window`)."""
-    return dwa_kernel.window(np.asarray(accel, dtype=float), _offsets(cfg), float(max_accel))
+    """Target accelerations (C, 3) reachable in one period with |a| ≤ a_max (:func:`kernel.window`)."""
+    return kernel.window(np.asarray(accel, dtype=float), _offsets(cfg), float(max_accel))
 
 
 def dock(state: KinematicState, end_m: np.ndarray, slots: int, dt: float) -> np.ndarray:
@@ -119,8 +118,8 @@ class DwaPlanner:
         order = np.array(tour(req, pending, state.position_m, t, now_nodes), dtype=np.int64)
         status, detail = SolveStatus.FEASIBLE, ""
         limits, weights, obstacles = self._kernel_args()
-        link = dwa_kernel.Link.from_channel(req.channel)
-        fixed = dwa_kernel.Fixed(
+        link = kernel.Link.from_channel(req.channel)
+        fixed = kernel.Fixed(
             cfg.control_period_s, dt, steps, per, _offsets(cfg), collection_altitude_m(req), end,
             cfg.dock_distance_m, DOCK_SPEED_M_S, cfg.max_duration_s,
         )  # fmt: skip
@@ -146,17 +145,17 @@ class DwaPlanner:
                 nodes = np.zeros((len(starts), steps + 1, node_power_w.size, 3))
                 jam = np.zeros((len(starts), steps + 1, jammer_power_w.size, 3))
             jerks = np.empty((len(starts), 3))
-            done, t, stop = dwa_kernel.run(
+            done, t, stop = kernel.run(
                 position, velocity, accel, t, req.t0_s, remaining, order, nodes, node_power_w, jam,
                 jammer_power_w, fixed, limits, obstacles, weights, link, jerks,
             )  # fmt: skip
             commands.extend(jerks[:done])
-            if stop == dwa_kernel.TOO_LONG:
+            if stop == kernel.TOO_LONG:
                 status, detail = SolveStatus.FAILED, f"no arrival within {cfg.max_duration_s:.0f} s"
-            if stop != dwa_kernel.RAN_OUT:
+            if stop != kernel.RAN_OUT:
                 break
         seq = np.repeat(np.array(commands).reshape(-1, 3), per, axis=0)
-        if stop == dwa_kernel.DOCK:
+        if stop == kernel.DOCK:
             seq = np.vstack([seq, dock(KinematicState(position, velocity, accel), end, cfg.dock_slots, dt)])
         traj = rollout(req.start, seq, dt)
         bits = expected_bits(req, traj)
@@ -175,16 +174,16 @@ class DwaPlanner:
             detail=detail,
         )
 
-    def _kernel_args(self) -> tuple[dwa_kernel.Limits, dwa_kernel.Weights, np.ndarray]:
+    def _kernel_args(self) -> tuple[kernel.Limits, kernel.Weights, np.ndarray]:
         """The mission's limits, the configuration's weights and the obstacles (O, 4: cx, cy, r, h, m) as the
         kernel takes them."""
         m, cfg, u = self.mission, self.cfg, self.mission.uav
         (x0, y0), (x1, y1) = u.geofence_m
-        limits = dwa_kernel.Limits(
+        limits = kernel.Limits(
             u.max_speed_m_s, u.max_accel_m_s2, u.min_alt_m, u.max_alt_m, x0, y0, x1, y1,
             m.planner.safe_distance_m, cfg.clearance_margin_m,
         )  # fmt: skip
-        weights = dwa_kernel.Weights(
+        weights = kernel.Weights(
             cfg.velocity_weight, cfg.control_weight, cfg.progress_weight, cfg.rate_weight,
             cfg.stop_accel_fraction, cfg.max_jerk_m_s3,
         )  # fmt: skip

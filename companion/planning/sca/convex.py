@@ -40,7 +40,6 @@ import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import Enum
 
 import casadi as ca
 import numpy as np
@@ -52,16 +51,6 @@ from companion.model.radio import Channel
 from companion.planning import uncertainty
 
 log = logging.getLogger(__name__)
-
-
-class SolveStatus(Enum):
-    OPTIMAL = "optimal"
-    FEASIBLE = "feasible"
-    #: a warm replan that passes the independent check of the limits but is still short of data, and closer to
-    #: collecting it than the plan it replaces (under the same predictions): flown, as the old plan would be worse
-    IMPROVED = "improved"
-    FALLBACK = "fallback"
-    FAILED = "failed"
 
 
 @dataclass(frozen=True)

@@ -1,9 +1,9 @@
 """One DWA control period compiled: the window, the candidates' rollouts, their limits and their score.
 
-:mod:`companion.planning.dwa` decides every period of a plan to the end of the mission, so a replan from the start
-of the reference mission is about 130 periods of 147 candidates over a 30-step horizon. In numpy that was some 60
-calls on (C, 3, H) arrays per period (0.7–0.9 ms); here it is one call, compiled by numba (``nogil``: the setpoint
-stream runs beside it), that walks each candidate's horizon once and stops at its first broken limit. The
+:mod:`companion.planning.dwa.planner` decides every period of a plan to the end of the mission, so a replan from
+the start of the reference mission is about 130 periods of 147 candidates over a 30-step horizon. In numpy that was
+some 60 calls on (C, 3, H) arrays per period (0.7–0.9 ms); here it is one call, compiled by numba (``nogil``: the
+setpoint stream runs beside it), that walks each candidate's horizon once and stops at its first broken limit. The
 arithmetic is DWA's (module doc there); three pieces restate formulas that live elsewhere, and
 ``tests/test_dwa_kernel.py`` holds them to those: :func:`rate_bps` is
 :func:`companion.model.radio.expected_rate_bps` at one point, :func:`clearance_m` is
@@ -301,7 +301,7 @@ def choose(
 ) -> int:
     """The best of the candidates ``targets`` (C, 3) from the state (position, velocity, acceleration (3,) each).
 
-    The highest score g (the module doc of :mod:`companion.planning.dwa`: the velocity field toward ``goal_m``,
+    The highest score g (the module doc of :mod:`companion.planning.dwa.planner`: the velocity field toward ``goal_m``,
     the jerk effort, the progress against ``goal_distance_m`` and, with ``collect``, the rate of the node at
     ``node_m`` (H, 3) of ``node_power_w`` under jammers ``jammers_m`` (H, J, 3)) among the candidates that keep
     every limit and clear every obstacle (O, 4) by the margin over all H steps; when none does, the one whose

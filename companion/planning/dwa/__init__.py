@@ -1,0 +1,1 @@
+"""The dynamic-window baseline: the planner and its compiled period."""
