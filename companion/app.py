@@ -19,7 +19,8 @@ from companion.flight import journal, limits
 from companion.flight.autopilots import AutopilotKind
 from companion.flight.ingest import Inbox, Ingest
 from companion.flight.link import VehicleLink
-from companion.flight.loop import EVENT_LOG_LEVELS, ExitReason, FlightLoop, LoopConfig, Resume
+from companion.flight.loop import EVENT_LOG_LEVELS, FlightLoop
+from companion.flight.loopconfig import ExitReason, LoopConfig, Resume
 from companion.flight.recording import JAMMER_COLOR, MIN_FREE_BYTES, PLAN_COLOR, Recorder, node_color
 from companion.model import bus
 from companion.model.faults import FaultSpec

@@ -181,7 +181,7 @@ def cmd_world(args: argparse.Namespace) -> int:
 def cmd_companion(args: argparse.Namespace) -> int:
     from companion import app
     from companion.flight.autopilots import AutopilotKind
-    from companion.flight.loop import ExitReason
+    from companion.flight.loopconfig import ExitReason
     from companion.model.faults import FaultSpec
     from companion.model.mission import MissionError
     from companion.model.signing import SigningKey

@@ -15,7 +15,7 @@ import pytest
 from conftest import MISSIONS
 
 from companion.flight.executor import DeterministicLatency, Latency, RequestKind, ThreadedExecutor, VirtualExecutor
-from companion.flight.loop import LoopConfig
+from companion.flight.loopconfig import LoopConfig, Phase
 from companion.model.mission import Mission
 from companion.planning.plan import Plan
 from companion.planning.planners import Planner, make_planner
@@ -348,8 +348,8 @@ def test_the_first_plan_is_made_during_the_climb_and_flown_on_arrival(monkeypatc
     for a plan). A slow first plan (longer than the climb) is re-timed on arrival as before."""
     from companion.flight import loop as flight_loop
 
-    asked: list[tuple[RequestKind, flight_loop.Phase, float, float]] = []
-    entered: dict[flight_loop.Phase, float] = {}
+    asked: list[tuple[RequestKind, Phase, float, float]] = []
+    entered: dict[Phase, float] = {}
     loops: list[flight_loop.FlightLoop] = []
     send, set_phase = flight_loop.FlightLoop._send, flight_loop.FlightLoop._set_phase
 
@@ -369,9 +369,9 @@ def test_the_first_plan_is_made_during_the_climb_and_flown_on_arrival(monkeypatc
     s = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC).summary
     assert_clean_completion(s)
     kind, phase, asked_s, t0_s = asked[0]
-    fly_s = entered[flight_loop.Phase.FLY]
-    assert kind is RequestKind.FIRST and phase is flight_loop.Phase.TAKEOFF
-    climb_s = fly_s - entered[flight_loop.Phase.TAKEOFF]
+    fly_s = entered[Phase.FLY]
+    assert kind is RequestKind.FIRST and phase is Phase.TAKEOFF
+    climb_s = fly_s - entered[Phase.TAKEOFF]
     assert fly_s - asked_s > 0.5 * climb_s  # asked for early in the climb
     assert abs(t0_s - fly_s) < 0.2 * climb_s  # timed for the end of it
     start_s = loops[0].stats.mission_start_s
@@ -453,7 +453,6 @@ class Owing(Stuck):
 def test_a_replan_short_of_data_is_flown_and_a_cold_one_still_tried(monkeypatch: pytest.MonkeyPatch) -> None:
     """Improved warm replans are adopted; as after a failed one, a cold replan is asked for (not within
     cold_retry_s of one that failed), given the plan it must beat."""
-    from companion.flight import loop as flight_loop
 
     asked = _requests(monkeypatch)
     planners: list[Owing] = []
@@ -465,7 +464,7 @@ def test_a_replan_short_of_data_is_flown_and_a_cold_one_still_tried(monkeypatch:
     mission = reference()
     s = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC, wrap_planner=wrap).summary
     colds = [t for k, t, _ in asked if k is RequestKind.COLD]
-    retry_s = flight_loop.LoopConfig().cold_retry_s
+    retry_s = LoopConfig().cold_retry_s
     assert s["completed"], s["exit"]  # the same trajectory, re-sent: flown to the end
     assert s["replans_improved"] >= 10 and s["replans_improved"] == s["replans_adopted"] - 1
     assert len(colds) >= 3 and all(b - a >= retry_s for a, b in itertools.pairwise(colds))
@@ -478,12 +477,11 @@ def test_a_replan_complete_again_after_short_ones_is_followed_by_a_cold_one(monk
     asks for a cold one, which searches the soonest arrival again; a complete one after a complete one does not."""
     from functools import partial
 
-    from companion.flight import loop as flight_loop
     from sim.evaluation import evaluate
 
     requests = _requests(monkeypatch)
     # every cold replan fails here: without the retry wait, each warm replan that asks for one gets it at once
-    monkeypatch.setattr(evaluate, "LoopConfig", partial(flight_loop.LoopConfig, cold_retry_s=1e-6))
+    monkeypatch.setattr(evaluate, "LoopConfig", partial(LoopConfig, cold_retry_s=1e-6))
     planners: list[Owing] = []
 
     def wrap(inner: Planner) -> Owing:
@@ -505,14 +503,13 @@ def test_a_replan_complete_again_after_short_ones_is_followed_by_a_cold_one(monk
 def test_a_cold_replan_that_found_nothing_is_not_asked_for_again_at_once(monkeypatch: pytest.MonkeyPatch) -> None:
     """Every warm replan fails: each asks for a cold one, but not within cold_retry_s of a cold one that failed
     (the current plan flies on meanwhile, and the warm replans go on at their period)."""
-    from companion.flight import loop as flight_loop
 
     asked = _requests(monkeypatch)
     mission = reference()
     s = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC, wrap_planner=Stuck).summary
     colds = [t for k, t, _ in asked if k is RequestKind.COLD]
     warms = [t for k, t, _ in asked if k is RequestKind.WARM]
-    retry_s = flight_loop.LoopConfig().cold_retry_s
+    retry_s = LoopConfig().cold_retry_s
     assert len(colds) >= 3 and len(warms) >= 3 * len(colds)
     assert all(b - a >= retry_s for a, b in itertools.pairwise(colds))
     assert s["replans_adopted"] == 1  # the first plan only, flown to the end
@@ -528,11 +525,10 @@ def test_the_first_plan_waits_for_tracks_that_know_their_velocity(monkeypatch: p
     """A first plan is flown for minutes on its predictions: it is asked for once every track's velocity σ is
     within first_plan_sigma_v_m_s (five reports, 2 s into the climb, gave 1.17 m/s; a static node was predicted
     at 1.8 m/s), and the climb still hides the wait on the reference mission."""
-    from companion.flight import loop as flight_loop
 
     requests = _requests(monkeypatch)
     mission = Mission.from_file(MISSIONS / "hard-five-nodes.toml")  # nine entities, every kind of motion
-    limit = flight_loop.LoopConfig().first_plan_sigma_v_m_s
+    limit = LoopConfig().first_plan_sigma_v_m_s
     # the loop's timing, not the plan, is under test: a fast planner, a short flight
     s = fly(mission, "dwa", mission.seed, latency=Latency.DETERMINISTIC, time_limit_s=20.0).summary
     asked = [(t, r) for k, t, r in requests if k is RequestKind.FIRST]
@@ -548,7 +544,6 @@ def test_the_first_plan_is_not_held_forever_by_tracks_that_never_settle(monkeypa
     """Tracks that never reach the velocity σ (noisy reports, an entity never heard): the first plan is asked for
     first_plan_max_wait_s after it could have been, with a warning, and the mission is flown."""
     from companion.flight import ingest as flight_ingest
-    from companion.flight import loop as flight_loop
 
     events = _events(monkeypatch)
     monkeypatch.setattr(flight_ingest.Ingest, "velocity_sigma_m_s", lambda self: math.inf)
@@ -557,7 +552,7 @@ def test_the_first_plan_is_not_held_forever_by_tracks_that_never_settle(monkeypa
     s = fly(mission, "cfc-sca-fast", mission.seed, latency=Latency.DETERMINISTIC).summary
     assert_clean_completion(s)
     asked = [t for k, t, _ in requests if k is RequestKind.FIRST]
-    wait_s = flight_loop.LoopConfig().first_plan_max_wait_s
+    wait_s = LoopConfig().first_plan_max_wait_s
     assert len(asked) == 1 and asked[0] >= wait_s
     assert any(e.startswith(f"first plan asked after {wait_s:.0f} s") for e in events), events
 

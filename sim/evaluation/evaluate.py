@@ -7,7 +7,7 @@ and drives it with :meth:`FlightLoop.tick` on a virtual clock between steps of
 the simulator's own autopilot and physics (:class:`sim.px4.autopilot.Autopilot`,
 the one ``corridor sim`` serves over MAVLink). What SITL carries over
 transports arrives here in-process: the vehicle through :class:`InProcessVehicle`
-(the loop's :class:`~companion.flight.loop.Vehicle`), the world's reports and
+(the loop's :class:`~companion.flight.vehicle.Vehicle`), the world's reports and
 radio counts as the same JSON payloads through the companion's
 :class:`~companion.flight.ingest.Inbox`, and plans through a
 :class:`~companion.flight.executor.VirtualExecutor`, which hands a plan back at
@@ -29,7 +29,8 @@ from companion.flight.autopilots import PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SU
 from companion.flight.executor import DeterministicLatency, Latency, VirtualExecutor
 from companion.flight.ingest import Inbox, Ingest
 from companion.flight.link import Telemetry
-from companion.flight.loop import FlightLoop, LoopConfig
+from companion.flight.loop import FlightLoop
+from companion.flight.loopconfig import LoopConfig
 from companion.flight.metrics import summarize
 from companion.model import bus
 from companion.model.mission import Mission
