@@ -17,6 +17,7 @@ from companion.planning.corridor import build_legs, visit_order
 from companion.planning.kinematic import kinematic_limit
 from companion.planning.plan import SolveStatus, fallback
 from companion.planning.planners import PLANNERS, Planner, cold_replan, make_planner
+from companion.planning.sca import iteration
 from companion.planning.sca.convex import ConvexSubproblem, intervals_for
 from companion.planning.sca.grids import FAST_GRID
 from companion.planning.sca.horizons import capped
@@ -26,7 +27,6 @@ from companion.planning.sca.planner import (
     LONG_GRID_AFTER_S,
     SHORTEN_EVERY,
     SHORTEN_EVERY_MAX,
-    CfcScaPlanner,
 )
 from companion.planning.scene import PlanRequest
 
@@ -190,20 +190,20 @@ def test_a_fatrop_iterate_that_passes_the_check_is_flown_without_ipopt(
     it; at least one such here (9 of 49 fatrop solves gave up on replans like these). Every replan is flown-ready
     by checks.py's own count: no limit broken, the data owed collected."""
     events: list[tuple[str, bool]] = []
-    solve, check = ConvexSubproblem.solve, CfcScaPlanner._check
+    solve, check = ConvexSubproblem.solve, iteration.check
 
     def spy_solve(self, sp, x0, solvers=None):
         sol = solve(self, sp, x0, solvers)
         events.append(("+".join(solvers) if solvers else "default", sol.ok))
         return sol
 
-    def spy_check(self, *args):
-        out = check(self, *args)
+    def spy_check(*args):
+        out = check(*args)
         events.append(("check", bool(out.feasible)))
         return out
 
     monkeypatch.setattr(ConvexSubproblem, "solve", spy_solve)
-    monkeypatch.setattr(CfcScaPlanner, "_check", spy_check)
+    monkeypatch.setattr(iteration, "check", spy_check)
     truth = mission_dict(REFERENCE)
     planner = make_planner("cfc-sca-fast", reference)
     req = PlanRequest.initial(reference, oracle=True)
@@ -248,7 +248,7 @@ def test_the_sca_reference_and_guess_are_held_in_the_geofence_and_altitude_band(
     corners = np.array([[0.0, 0.0, 60.0], [x1 + 300.0, 0.0, 60.0], [x1 + 300.0, y0 - 200.0, 5.0], [0.0, 0.0, 400.0]])
     path = np.vstack([np.linspace(a, b, 200, endpoint=False) for a, b in itertools.pairwise(corners)])
     prob = planner.problem(planner.coarse, 20)
-    ref, states = planner._reference(prob, 20, path)
+    ref, states = iteration.reference(reference, prob, 20, path)
     for pts in (ref, states[:, :3]):
         assert np.all(pts[:, 0] >= x0) and np.all(pts[:, 0] <= x1)
         assert np.all(pts[:, 1] >= y0) and np.all(pts[:, 1] <= y1)

@@ -126,7 +126,7 @@ class SubSolution:
     jerks: np.ndarray  # (n, 3)
     slack: np.ndarray  # (N,) fraction of each node's remaining data not covered
     objective: float
-    #: the solver gave up on this iterate and the planner's check passed it (see ``CfcScaPlanner._sca``)
+    #: the solver gave up on this iterate and the check passed it (see :func:`companion.planning.sca.iteration.run`)
     verified_iterate: bool = False
 
 

@@ -18,33 +18,29 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, replace
-from typing import NamedTuple
+from dataclasses import replace
 
 import numpy as np
 
-from companion.model.kinematics import KinematicState, Trajectory, rollout
+from companion.model.kinematics import KinematicState, rollout
 from companion.model.mission import Mission
-from companion.planning import uncertainty
 from companion.planning.corridor import InitialPath, direct_initial_path, initial_path
 from companion.planning.feasibility import evidence
 from companion.planning.kinematic import kinematic_limit
 from companion.planning.obstacles import correct
-from companion.planning.plan import Plan, SolveStatus, expected_bits, fallback, remaining_lower_bound_s
-from companion.planning.safety import violations
-from companion.planning.sca import horizons
+from companion.planning.plan import Plan, SolveStatus, fallback, remaining_lower_bound_s
+from companion.planning.sca import horizons, iteration
 from companion.planning.sca.convex import (
     IPOPT_IMPROVE,
     ConvexSubproblem,
     ScaConfig,
-    Subproblem,
-    SubSolution,
     intervals_for,
     is_built,
     ladder_size,
     ladder_sizes,
     subproblem,
 )
+from companion.planning.sca.iteration import Attempt
 from companion.planning.scene import PlanRequest
 
 log = logging.getLogger(__name__)
@@ -79,30 +75,6 @@ LONG_GRID_AFTER_S = 150.0
 #: solving is flight time spent on an old plan: five-node random missions' cold replans took 20–60 s, and 9 of their
 #: flights timed out.
 COLD_REPLAN_TOLERANCE = 0.05
-
-
-@dataclass
-class _Attempt:
-    feasible: bool
-    converged: bool
-    trajectory: Trajectory
-    bits: np.ndarray
-    iterations: int
-    objective: float
-    solution: SubSolution | None
-    reason: str
-    shortfall_bits: float = math.inf  # data still missing over all nodes, as the check counts it (bit)
-
-
-class _Check(NamedTuple):
-    """What the independent check of a solution found (see :meth:`CfcScaPlanner._check`)."""
-
-    trajectory: Trajectory  # on the slot grid, by the true model
-    feasible: bool  # no limit broken and every node's data counted in
-    bits: np.ndarray  # (N,) expected bits per node
-    violations: list[str]  # the limits it breaks
-    counted_bits: np.ndarray  # (N,) the bits it is checked on (with the uncertainty margin, the worst case)
-    short: np.ndarray  # indices of the nodes short of data
 
 
 class CfcScaPlanner:
@@ -260,165 +232,6 @@ class CfcScaPlanner:
                     return True
         return False
 
-    def _subproblem(self, req: PlanRequest, prob: ConvexSubproblem, active: int, ref: np.ndarray) -> Subproblem:
-        t = req.t0_s + prob.point_times_s()
-        k = self._sigmas
-        node_shift = uncertainty.shifts_m(req.nodes, t, k, req.t0_s)
-        jammer_shift = uncertainty.shifts_m(req.jammers, t, k, req.t0_s)
-        if not (np.any(node_shift > 0) or np.any(jammer_shift > 0)):  # exact positions (the oracle)
-            node_shift = jammer_shift = None
-        return Subproblem(
-            start=req.start,
-            end_m=np.asarray(self.mission.uav.end_m, dtype=float),
-            active=active,
-            ref_m=ref,
-            node_m=req.node_positions_m(t),
-            jammer_m=req.jammer_positions_m(t),
-            node_power_w=req.node_power_w,
-            jammer_power_w=req.jammer_power_w,
-            remaining_bits=np.maximum(req.remaining_bits, 0.0),
-            node_shift_m=node_shift,
-            jammer_shift_m=jammer_shift,
-        )
-
-    def _reference(self, prob: ConvexSubproblem, active: int, path_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Check-point reference (P, 3) and a state guess (n+1, 9) from a path.
-
-        The path (K+1, 3) on the slot grid is re-timed to ``active`` intervals by
-        :func:`warp` (slow stretches shortened first, so the guess stays within
-        the speed limit where it can) and held in the subproblem's box (geofence
-        and altitude band); padding points sit at the end.
-        """
-        dt = self.mission.planner.slot_s
-        end = np.asarray(self.mission.uav.end_m, dtype=float)
-        horizon = active * prob.h_s
-        t_new, pos_new = horizons.warp(path_m, dt, horizon, 0.9 * self.mission.uav.max_speed_m_s)
-
-        def at(t: np.ndarray) -> np.ndarray:
-            pts = np.stack([np.interp(t, t_new, pos_new[:, i]) for i in range(3)], axis=1)
-            pts[t > horizon + 1e-9] = end
-            # held in the geofence and the altitude band: a corridor path follows a node's prediction, which can
-            # leave the geofence (random-1-0076's followed n5, a random walk, out by up to 282 m), and a guess
-            # that far outside the subproblem's box cost fatrop and IPOPT their iteration limits on its first solve
-            return np.clip(pts, prob.box_lo_m, prob.box_hi_m)
-
-        ref = at(prob.point_times_s())
-        tb = np.arange(prob.n + 1) * prob.h_s
-        pos = at(tb)
-        vel = np.gradient(pos, prob.h_s, axis=0)
-        vel[tb >= horizon] = 0.0
-        vel[0] = 0.0
-        speed = np.linalg.norm(vel, axis=1)
-        vmax = 0.95 * self.mission.uav.max_speed_m_s
-        vel *= np.minimum(1.0, vmax / np.maximum(speed, 1e-9))[:, None]
-        states = np.hstack([pos, vel, np.zeros_like(pos)])
-        return ref, states
-
-    def _fine(self, req: PlanRequest, prob: ConvexSubproblem, sol: SubSolution, active: int) -> Trajectory:
-        jerks = np.repeat(sol.jerks[:active], prob.config.interval_slots, axis=0)
-        return rollout(req.start, jerks, self.mission.planner.slot_s)
-
-    def _sca(
-        self,
-        req: PlanRequest,
-        prob: ConvexSubproblem,
-        active: int,
-        ref: np.ndarray,
-        guess: np.ndarray,
-        max_iterations: int,
-        stop_when_feasible: bool,
-        robust: bool = True,
-        improve_only: bool = False,
-    ) -> _Attempt:
-        """Algorithm 3 at a fixed number of active intervals.
-
-        Each iteration solves the subproblem linearised at the previous iterate and
-        checks the result on the slot grid with the true model; the best verified
-        iterate is kept. Stops on convergence, on the first verified iterate when
-        asked, or when the data slack stalls (the horizon is too short). ``robust``:
-        IPOPT takes over where fatrop gives up; ``improve_only`` (a try that can only
-        improve a plan in hand), IPOPT with its shorter cap (``ScaConfig.improve_max_iter``).
-        """
-        cfg = prob.config
-        best: _Attempt | None = None
-        last: _Attempt | None = None
-        x0 = guess
-        prev_obj, prev_slack = math.inf, math.inf
-        stall = 0
-        for it in range(1, max_iterations + 1):
-            sp = self._subproblem(req, prob, active, ref)
-            # where fatrop gives up on an iterate that passes the check (its line search stalls short of the
-            # subproblem's optimum), the iterate is kept as this iteration's, and IPOPT (up to 8× the solve) takes
-            # over only where it does not verify (reference warm replans: fatrop gave up on 9 of 49); a kept
-            # iterate is not the subproblem's optimum, so the SCA is not called converged on it
-            sol = prob.solve(sp, x0, prob.solvers[:1])
-            checked: _Check | None = None
-            if not sol.ok and np.all(np.isfinite(sol.x)):
-                probe = self._check(req, prob, sol, active)
-                if probe.feasible:
-                    log.debug("%s: kept fatrop's last iterate (%s), verified", self.name, sol.status)
-                    sol = replace(sol, ok=True, status=f"{sol.status}, iterate verified", verified_iterate=True)
-                    checked = probe
-            fallback = prob.fallback(improve_only) if robust else []
-            if not sol.ok and fallback:
-                sol = prob.solve(sp, x0, fallback)
-            if not sol.ok:
-                if last is None:
-                    last = _Attempt(
-                        False,
-                        False,
-                        rollout(req.start, np.zeros((0, 3)), 1.0),
-                        np.zeros(0),
-                        it,
-                        math.inf,
-                        None,
-                        f"subproblem {sol.status}",
-                    )
-                else:
-                    last.reason = f"subproblem {sol.status}"
-                break
-            traj, feasible, bits, bad, counted, short = checked or self._check(req, prob, sol, active)
-            change = abs(prev_obj - sol.objective)
-            converged = not sol.verified_iterate and change <= cfg.tolerance * max(1.0, abs(sol.objective))
-            if bad:
-                reason = "; ".join(bad)
-            elif short.size:
-                reason = f"data short for {', '.join(self.mission.nodes[i].id for i in short)}"
-            else:
-                reason = ""
-            last = _Attempt(feasible, converged, traj, bits, it, sol.objective, sol, reason, _shortfall(req, counted))
-            if feasible and (best is None or sol.objective < best.objective):
-                best = last
-            if feasible and (converged or stop_when_feasible):
-                break
-            slack = float(np.sum(sol.slack))
-            stall = stall + 1 if slack > 1e-3 and slack > 0.9 * prev_slack else 0
-            if stall >= 2:
-                break
-            prev_obj, prev_slack = sol.objective, slack
-            ref = prob.check_point_positions(sol.states, sol.jerks)
-            x0 = sol.x
-        out = best if best is not None else last
-        assert out is not None
-        return out
-
-    def _check(self, req: PlanRequest, prob: ConvexSubproblem, sol: SubSolution, active: int) -> _Check:
-        """The independent check of a solution on the slot grid with the true model (see :class:`_Check`)."""
-        traj = self._fine(req, prob, sol, active)
-        bits = expected_bits(req, traj)
-        bad = violations(self.mission, traj)
-        # with the uncertainty margin the data must be in even at the worst case (see uncertainty.py)
-        counted = self._counted_bits(req, traj, bits)
-        short = np.flatnonzero(counted < req.remaining_bits * (1 - 1e-9))
-        return _Check(traj, not bad and short.size == 0, bits, bad, counted, short)
-
-    def _counted_bits(self, req: PlanRequest, traj: Trajectory, bits: np.ndarray | None = None) -> np.ndarray:
-        """The bits per node (N,) a plan is checked on: with the uncertainty margin, at the worst case (see
-        uncertainty.py); else ``bits`` (the expected bits, computed when not given)."""
-        if self._sigmas > 0.0 and _uncertain(req):
-            return expected_bits(req, traj, self._sigmas)
-        return expected_bits(req, traj) if bits is None else bits
-
     def _probe(
         self,
         req: PlanRequest,
@@ -430,12 +243,14 @@ class CfcScaPlanner:
         stop_when_feasible: bool,
         robust: bool = True,
         improve_only: bool = False,
-    ) -> _Attempt:
+    ) -> Attempt:
         prob = self.problem(cfg, size)
         self._solved_sizes.add((cfg, prob.n))
-        ref, states = self._reference(prob, active, path_m)
+        ref, states = iteration.reference(self.mission, prob, active, path_m)
         guess = prob.guess(states, np.zeros((prob.n, 3)))
-        return self._sca(req, prob, active, ref, guess, iterations, stop_when_feasible, robust, improve_only)
+        return iteration.run(
+            self.name, req, prob, active, ref, guess, iterations, stop_when_feasible, self._sigmas, robust, improve_only
+        )
 
     def _search(
         self,
@@ -446,12 +261,12 @@ class CfcScaPlanner:
         n_lo: int,
         stats: dict,
         widen: bool = True,
-    ) -> tuple[_Attempt | None, int, _Attempt]:
+    ) -> tuple[Attempt | None, int, Attempt]:
         """Smallest feasible number of intervals in (n_lo, n_hi], by bisection; ``widen``: past n_hi too, up to
         the time the flight has left (``req.max_duration_s``)."""
-        best: _Attempt | None = None
+        best: Attempt | None = None
         best_n = n_hi
-        last: _Attempt | None = None
+        last: Attempt | None = None
         n_max = horizons.longest(req, cfg)
         # the upper end first, widened if the SCA cannot meet it
         tries = [min(math.ceil(n_hi * grow), n_max) for grow in ((1.0, 1.3, 1.7) if widen else (1.0,))]
@@ -467,8 +282,8 @@ class CfcScaPlanner:
         return self._bisect(req, cfg, best, best_n, n_lo, stats)
 
     def _bisect(
-        self, req: PlanRequest, cfg: ScaConfig, best: _Attempt, hi: int, lo: int, stats: dict
-    ) -> tuple[_Attempt, int, _Attempt]:
+        self, req: PlanRequest, cfg: ScaConfig, best: Attempt, hi: int, lo: int, stats: dict
+    ) -> tuple[Attempt, int, Attempt]:
         """Smallest feasible number of intervals in (lo, hi], each probe re-timing the best plan so far.
 
         Each probe solves the ladder size of its own horizon, or a larger size this search has solved already
@@ -517,8 +332,8 @@ class CfcScaPlanner:
         n_lo: int,
         refine: bool,
         stats: dict,
-        galloped: tuple[_Attempt | None, int, _Attempt | None],
-    ) -> tuple[_Attempt | None, int, _Attempt]:
+        galloped: tuple[Attempt | None, int, Attempt | None],
+    ) -> tuple[Attempt | None, int, Attempt]:
         """The search from the initial paths after the gallop (``galloped``: its best, horizon and last attempt).
 
         Seeds: the planner's initial path (``path_m``, ``n_path`` intervals; the horizons the gallop found short
@@ -572,7 +387,7 @@ class CfcScaPlanner:
         assert last is not None
         return best, best_n, last
 
-    def _kinematic_seed(self, req: PlanRequest, cfg: ScaConfig, n_hi: int, stats: dict) -> tuple[int, _Attempt] | None:
+    def _kinematic_seed(self, req: PlanRequest, cfg: ScaConfig, n_hi: int, stats: dict) -> tuple[int, Attempt] | None:
         """Probe the obstacle-aware fastest path (from a start at rest) at its own duration.
 
         Returns the number of intervals and the attempt when it verifies (every
@@ -597,12 +412,12 @@ class CfcScaPlanner:
 
     def _gallop(
         self, req: PlanRequest, cfg: ScaConfig, path_m: np.ndarray, lo: int, n_hi: int, n_lo: int, stats: dict
-    ) -> tuple[_Attempt | None, int, _Attempt | None]:
+    ) -> tuple[Attempt | None, int, Attempt | None]:
         """Smallest feasible number of intervals above ``lo`` (where the fastest path fell short of data): a few
         horizons growing from it (:data:`GALLOP`), then bisection below the first feasible one. A minimum-time
         plan sits near the kinematic limit, so this probes fewer and smaller subproblems than bisecting down from
         the initial path's horizon; (None, n_hi, last) when none of them is feasible."""
-        last: _Attempt | None = None
+        last: Attempt | None = None
         base = lo
         for grow in GALLOP:
             n = max(lo + 1, math.ceil(base * grow))
@@ -620,7 +435,7 @@ class CfcScaPlanner:
     def _result(
         self,
         req: PlanRequest,
-        att: _Attempt,
+        att: Attempt,
         status: SolveStatus,
         t_start: float,
         stats: dict,
@@ -641,7 +456,7 @@ class CfcScaPlanner:
             lower_bound_s=remaining_lower_bound_s(req),
             paper_slots=paper_slots,
             detail=detail,
-            margin_dropped=self._sigmas < self.mission.planner.uncertainty_sigmas and _uncertain(req),
+            margin_dropped=self._sigmas < self.mission.planner.uncertainty_sigmas and iteration.uncertain(req),
             probes=tuple(stats["probes"]),
             kinematic_limit_s=stats.get("kinematic_limit_s"),
             grid_slots=stats.get("grid_slots"),
@@ -671,7 +486,7 @@ class CfcScaPlanner:
         replans keep it; the next cold plan tries the margin again.
         """
         k = self.mission.planner.uncertainty_sigmas
-        if k <= 0.0 or not _uncertain(req):
+        if k <= 0.0 or not iteration.uncertain(req):
             self._sigmas = k
             return self._plan_at(req, refine, explain=explain, previous=previous)
         t_start = time.perf_counter()
@@ -754,7 +569,7 @@ class CfcScaPlanner:
         status = SolveStatus.OPTIMAL if best.converged else SolveStatus.FEASIBLE
         return self._result(req, best, status, t_start, stats, path.position_m, paper_slots, "")
 
-    def _refine(self, req: PlanRequest, coarse: _Attempt, slots: int, step: int, stats: dict) -> _Attempt:
+    def _refine(self, req: PlanRequest, coarse: Attempt, slots: int, step: int, stats: dict) -> Attempt:
         """Re-solve on the fine grid and search the last coarse interval slot by slot."""
         fine = self.fine
         assert fine is not None
@@ -828,7 +643,7 @@ class CfcScaPlanner:
         longer = keep + max(2, math.ceil(WARM_STRETCH * keep))
         earlier = [(keep - 1, 1)] if keep > 1 and self._warm_count >= self._next_earlier else []
         stats: dict = {"iterations": 0, "probes": [], "grid_slots": cfg.interval_slots}
-        att: _Attempt | None = None
+        att: Attempt | None = None
         path, k = previous.initial_path_m, previous.paper_slots
         # (intervals, × warm_iterations)
         for active, steps in horizons.capped([*earlier, (keep, 1), (keep + 1, 2), (longer, 3)], cap):
@@ -864,18 +679,20 @@ class CfcScaPlanner:
         duration. The rest of the data is left to the replans, as after a short replan in flight (random-1-0077,
         -0103, -0141, -0190: four to eight five-node first plans failed in 186-233 s of solving while a node left
         the geofence for good; each node alone could have been collected before it left)."""
-        closest: _Attempt | None = stats.get("closest")
+        closest: Attempt | None = stats.get("closest")
         if closest is None or (previous is None and not req.accept_short):
             return None
         if previous is None:
             tr = closest.trajectory
             held = rollout(KinematicState.at_rest(req.start.position_m), np.zeros((tr.slots, 3)), tr.slot_s)
-            before = _shortfall(req, self._counted_bits(req, held))
+            before = iteration.shortfall(req, iteration.counted_bits(req, held, self._sigmas))
             if before <= 0.0:
                 return None
             how, than = f"{how}, set off short of data, the rest left to the replans", "holding at the start"
         else:
-            before = _shortfall(req, self._counted_bits(req, fallback(previous, req, 0.0, "").trajectory))
+            before = iteration.shortfall(
+                req, iteration.counted_bits(req, fallback(previous, req, 0.0, "").trajectory, self._sigmas)
+            )
             than = "the previous plan"
         if closest.shortfall_bits > (1.0 - IMPROVEMENT) * before:
             return None
@@ -894,7 +711,7 @@ class CfcScaPlanner:
         active: int,
         iterations: int,
         robust: bool = True,
-    ) -> _Attempt:
+    ) -> Attempt:
         """``iterations`` SCA steps at ``active`` intervals of grid ``cfg`` from the previous plan shifted by
         ``elapsed``.
 
@@ -910,10 +727,10 @@ class CfcScaPlanner:
         st = previous.trajectory.sample_many(elapsed + np.arange(prob.n + 1) * prob.h_s * factor)
         states = np.hstack([st.position_m, st.velocity_m_s * factor, st.acceleration_m_s2 * factor**2])
         guess = prob.guess(states, np.zeros((prob.n, 3)))
-        return self._sca(req, prob, active, ref, guess, iterations, True, robust)
+        return iteration.run(self.name, req, prob, active, ref, guess, iterations, True, self._sigmas, robust)
 
 
-def _counted(stats: dict, cfg: ScaConfig, active: int, att: _Attempt) -> _Attempt:
+def _counted(stats: dict, cfg: ScaConfig, active: int, att: Attempt) -> Attempt:
     """``att``, counted in the search's ``stats``: its iterations, its probe (horizon in slots, grid, verified) and,
     when it is within the limits but short of data, whether it is the least short so far (``stats["closest"]``)."""
     stats["iterations"] += att.iterations
@@ -922,16 +739,6 @@ def _counted(stats: dict, cfg: ScaConfig, active: int, att: _Attempt) -> _Attemp
     if att.reason.startswith("data short") and (closest is None or att.shortfall_bits < closest.shortfall_bits):
         stats["closest"] = att
     return att
-
-
-def _shortfall(req: PlanRequest, counted: np.ndarray) -> float:
-    """The data still missing (bit) over all nodes when each collects ``counted`` (N,) bit."""
-    return float(np.sum(np.maximum(req.remaining_bits - counted, 0.0)))
-
-
-def _uncertain(req: PlanRequest) -> bool:
-    """Whether any node or jammer is a prediction with a covariance (a track), not an exact position."""
-    return any(hasattr(m, "covariance_m2") for m in (*req.nodes, *req.jammers))
 
 
 def _at_rest(req: PlanRequest) -> bool:
