@@ -337,6 +337,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 def cmd_campaign(args: argparse.Namespace) -> int:
     _interrupt_on_sigterm()
     from companion.flight.executor import Latency
+    from companion.model.mission import VisitingOrder
     from companion.planning.planners import PlannerKind
     from sim.campaigns import campaign  # flies the simulator in-process: imported by this subcommand only
     from sim.evaluation.pool import default_workers
@@ -347,8 +348,9 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     out = Path(args.out)
     command = "corridor " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["campaign"] else "corridor campaign random"
     workers = default_workers() if args.workers is None else args.workers
+    order = VisitingOrder(args.visiting_order) if args.visiting_order else None
     results = campaign.run_random(
-        args.missions, args.seed, out, planners, workers, args.scheduler, Latency(args.latency)
+        args.missions, args.seed, out, planners, workers, args.scheduler, Latency(args.latency), visiting_order=order
     )
     aggregated = json.loads((out / "aggregate.json").read_text())
     if args.docs:
@@ -634,6 +636,13 @@ def build_parser() -> argparse.ArgumentParser:
     cr.add_argument("--scheduler", default=None, help="a Dask scheduler address, or 'local'")
     cr.add_argument("--latency", default="measured", choices=("measured", "deterministic"))
     cr.add_argument("--docs", default=None, help="also write the Markdown report here (figures beside it)")
+    cr.add_argument(
+        "--visiting-order",
+        default=None,
+        choices=("shortest", "timed"),
+        help="the planners' order of the nodes, written into every drawn mission ([planner] visiting_order; "
+        "default: the missions' own, the shortest tour)",
+    )
     cr.set_defaults(func=cmd_campaign)
     cq = csub.add_parser(
         "perception",

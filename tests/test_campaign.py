@@ -10,13 +10,14 @@ import subprocess
 import sys
 import time
 import tomllib
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 from conftest import MISSIONS, ROOT, default_sigint
 
-from companion.model.mission import Mission, MotionKind, Prediction
+from companion.model.mission import Mission, MissionError, MotionKind, Prediction, VisitingOrder
 from sim.campaigns import campaign, montecarlo
 from sim.campaigns import screen as screen_module
 from sim.campaigns.screen import SHARE_CERTAIN, best_rates_bps, screen, time_sharing_share
@@ -167,6 +168,23 @@ def test_the_time_sharing_bound_labels_nodes_one_uav_cannot_serve_together() -> 
     shared = Mission.from_dict(_two_far_nodes(0.3))
     share_ok, _ = time_sharing_share(shared, 300.0)
     assert share_ok > 1.0 and screen(shared, 300.0) is True
+
+
+def test_a_campaign_asked_for_the_timed_order_writes_it_into_every_mission_it_draws(tmp_path: Path) -> None:
+    """``--visiting-order timed``: each drawn mission's file asks its planner for the timed order (re-flown alone it
+    flies as in the campaign), the rest of the mission as drawn; without it, the files are the distribution's."""
+    plain = campaign.draw_missions(tmp_path / "plain", 3, 5)
+    timed = campaign.draw_missions(tmp_path / "timed", 3, 5, VisitingOrder.TIMED)
+    for (p_path, p_mission), (t_path, t_mission) in zip(plain, timed, strict=True):
+        assert p_mission.planner.visiting_order is VisitingOrder.SHORTEST
+        assert Mission.from_file(t_path).planner.visiting_order is VisitingOrder.TIMED
+        assert replace(t_mission, planner=p_mission.planner, source=p_mission.source) == p_mission
+        assert p_path.read_text(encoding="utf-8") == dumps(montecarlo.draw(5, plain.index((p_path, p_mission))))
+    runs = tmp_path / "plain" / "runs"
+    runs.mkdir()
+    (runs / f"{plain[1][1].name}--cfc-sca-fast.json").write_text("{}")  # one flight of the shortest-tour campaign
+    with pytest.raises(MissionError, match=plain[1][0].name):  # resuming it with another order would mix the two
+        campaign.draw_missions(tmp_path / "plain", 3, 5, VisitingOrder.TIMED)
 
 
 def test_verdicts_of_another_screen_version_are_screened_again(tmp_path: Path) -> None:

@@ -25,7 +25,7 @@ import numpy as np
 
 from companion.flight.executor import Latency
 from companion.model.files import write_whole
-from companion.model.mission import Mission
+from companion.model.mission import Mission, MissionError, VisitingOrder
 from sim.campaigns import montecarlo, screen
 from sim.evaluation.evaluate import Run
 from sim.evaluation.pool import Flight, bar, run_flights, run_tasks
@@ -52,16 +52,28 @@ def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def draw_missions(out: Path, n: int, seed: int) -> list[tuple[Path, Mission]]:
-    """Draw (or find, identical) the campaign's missions in ``out/missions``."""
+def draw_missions(
+    out: Path, n: int, seed: int, visiting_order: VisitingOrder | None = None
+) -> list[tuple[Path, Mission]]:
+    """Draw (or find, identical) the campaign's missions in ``out/missions``; with ``visiting_order``, each mission
+    file asks its planner for that order of the nodes (``[planner] visiting_order``), so that a mission re-flown
+    alone from its file flies as the campaign flew it."""
     folder = out / "missions"
     folder.mkdir(parents=True, exist_ok=True)
     missions = []
     for k in range(n):
         data = montecarlo.draw(seed, k)
+        if visiting_order is not None:
+            data["planner"] = {**data["planner"], "visiting_order": visiting_order.value}
         path = folder / f"{data['name']}.toml"
         text = dumps(data)
         if not path.exists() or path.read_text(encoding="utf-8") != text:
+            if path.exists() and any((out / "runs").glob(f"{data['name']}--*.json")):
+                # its flights are of the mission as it was drawn then: resuming would mix two campaigns
+                raise MissionError(
+                    f"{path}: flown already as drawn otherwise (another --visiting-order, or another version of "
+                    "the distribution); give the campaign another --out"
+                )
             path.write_text(text, encoding="utf-8")
         missions.append((path, Mission.from_file(path)))
     return missions
@@ -151,9 +163,11 @@ def run_random(
     scheduler: str | None = None,
     latency: Latency = Latency.MEASURED,
     progress: bool = True,
+    visiting_order: VisitingOrder | None = None,
 ) -> dict[str, Any]:
-    """Draw, screen and fly the campaign (resuming what ``out/runs`` holds); returns results.json's dict."""
-    missions = draw_missions(out, n, seed)
+    """Draw, screen and fly the campaign (resuming what ``out/runs`` holds); returns results.json's dict.
+    ``visiting_order``: the planners' order of the nodes in every mission (None: the missions' default)."""
+    missions = draw_missions(out, n, seed, visiting_order)
     verdicts = screened(out, missions, workers, scheduler, progress)
     runs_dir = out / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
@@ -180,7 +194,14 @@ def run_random(
     results = {
         "mission": f"random campaign: {n} missions, seed {seed}",
         "latency": latency.value,
-        "campaign": {"kind": "random", "missions": n, "seed": seed, "planners": planners, "time_limit_s": TIME_LIMIT_S},
+        "campaign": {
+            "kind": "random",
+            "missions": n,
+            "seed": seed,
+            "planners": planners,
+            "time_limit_s": TIME_LIMIT_S,
+            "visiting_order": (visiting_order or VisitingOrder.SHORTEST).value,
+        },
         "runs": rows,
     }
     (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
@@ -310,7 +331,8 @@ def write_docs(results: dict[str, Any], aggregated: dict[str, Any], md_path: Pat
         "flight loop, the companion's own, on a virtual clock). Missions are drawn from the distribution in "
         "`sim/campaigns/montecarlo.py`; each is in the campaign folder's `missions/`, re-flyable alone with "
         "`corridor eval`. "
-        f"{camp['missions']} missions, seed {camp['seed']}, time limit {camp['time_limit_s']:.0f} s. "
+        f"{camp['missions']} missions, seed {camp['seed']}, time limit {camp['time_limit_s']:.0f} s, "
+        f"visiting order `{camp.get('visiting_order', 'shortest')}`. "
         "A mission the independent screen (`sim/campaigns/screen.py`) finds infeasible is counted apart, "
         "never as a success.",
         "",
