@@ -102,14 +102,17 @@ def screened(
         log.info("%s: verdicts of another screen version; screening again", path)
     todo = [mission for _, mission in missions if mission.name not in known]
 
+    def save() -> None:
+        write_whole(path, json.dumps({"version": screen.VERSION, "verdicts": known}, indent=1) + "\n")
+
     def keep(k: int, verdict: bool | str) -> None:
         known[todo[k].name] = verdict
-        write_whole(path, json.dumps({"version": screen.VERSION, "verdicts": known}, indent=1) + "\n")
+        save()
 
     if todo:
         labels = [f"screen {m.name}" for m in todo]
         run_tasks(screen_one, todo, labels, workers, scheduler, bar if progress else None, on_result=keep)
-    write_whole(path, json.dumps({"version": screen.VERSION, "verdicts": known}, indent=1) + "\n")
+    save()
     return known
 
 
@@ -200,7 +203,8 @@ def run_random(
             "seed": seed,
             "planners": planners,
             "time_limit_s": TIME_LIMIT_S,
-            "visiting_order": (visiting_order or VisitingOrder.SHORTEST).value,
+            # what the drawn missions ask for (their own default when the campaign does not say)
+            "visiting_order": missions[0][1].planner.visiting_order.value if missions else None,
         },
         "runs": rows,
     }

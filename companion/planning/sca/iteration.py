@@ -58,9 +58,8 @@ def subproblem_for(req: PlanRequest, prob: ConvexSubproblem, active: int, ref: n
     """The subproblem's values for ``req`` at ``active`` intervals, linearised at the check points ``ref`` (P, 3)
     ENU m, with the predictions' ``sigmas`` σ uncertainty margin (none for exact positions)."""
     t = req.t0_s + prob.point_times_s()
-    k = sigmas
-    node_shift = uncertainty.shifts_m(req.nodes, t, k, req.t0_s)
-    jammer_shift = uncertainty.shifts_m(req.jammers, t, k, req.t0_s)
+    node_shift = uncertainty.shifts_m(req.nodes, t, sigmas, req.t0_s)
+    jammer_shift = uncertainty.shifts_m(req.jammers, t, sigmas, req.t0_s)
     if not (np.any(node_shift > 0) or np.any(jammer_shift > 0)):  # exact positions (the oracle)
         node_shift = jammer_shift = None
     return Subproblem(
