@@ -458,6 +458,7 @@ def _positive_int(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from companion.model.mission import VisitingOrder
     from companion.planning.planners import PLANNERS
 
     parser = argparse.ArgumentParser(prog="corridor", description="UAV data collection through jammed corridors.")
@@ -639,9 +640,9 @@ def build_parser() -> argparse.ArgumentParser:
     cr.add_argument(
         "--visiting-order",
         default=None,
-        choices=("shortest", "timed"),
+        choices=tuple(o.value for o in VisitingOrder),
         help="the planners' order of the nodes, written into every drawn mission ([planner] visiting_order; "
-        "default: the missions' own, the shortest tour)",
+        "default: the missions' own, the shortest tour; best: an SCA planner plans along both where they differ)",
     )
     cr.set_defaults(func=cmd_campaign)
     cq = csub.add_parser(
