@@ -458,7 +458,6 @@ def _positive_int(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from companion.model.mission import VisitingOrder
     from companion.planning.planners import PLANNERS
 
     parser = argparse.ArgumentParser(prog="corridor", description="UAV data collection through jammed corridors.")
@@ -640,9 +639,9 @@ def build_parser() -> argparse.ArgumentParser:
     cr.add_argument(
         "--visiting-order",
         default=None,
-        choices=tuple(o.value for o in VisitingOrder),
+        choices=("shortest", "timed"),
         help="the planners' order of the nodes, written into every drawn mission ([planner] visiting_order; "
-        "default: the missions' own, the shortest tour; best: an SCA planner plans along both where they differ)",
+        "default: the missions' own, the shortest tour)",
     )
     cr.set_defaults(func=cmd_campaign)
     cq = csub.add_parser(

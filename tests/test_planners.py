@@ -27,7 +27,6 @@ from companion.planning.sca.planner import (
     LONG_GRID_AFTER_S,
     SHORTEN_EVERY,
     SHORTEN_EVERY_MAX,
-    better,
 )
 from companion.planning.scene import PlanRequest
 
@@ -715,28 +714,3 @@ def test_the_timed_visiting_order_takes_a_node_before_it_drives_out_of_reach() -
     assert build_legs(blind_req)[1] == (0, 1)
     blind = make_planner("cfc-sca-fast", shortest).plan(blind_req)
     assert not blind.usable and "fleeing" in blind.detail, blind.detail
-
-    # "best": the SCA plans along both orders where they differ and keeps the one that collects fleeing's data
-    best = Mission.from_dict({**data, "planner": {**data["planner"], "visiting_order": "best"}})
-    kept = make_planner("cfc-sca-fast", best).plan(replace(req, mission=best))
-    assert kept.usable, kept.detail
-    assert np.array_equal(kept.trajectory.position_m, plan.trajectory.position_m)
-    assert kept.iterations > plan.iterations  # both were planned
-
-
-def test_the_better_of_two_plans_flies_then_collects_then_arrives_first() -> None:
-    """:func:`better`'s order, on one plan made to differ in status, arrival and expected data: fit to fly, then
-    collecting every node's data, then the earlier arrival or, short of data, the less short."""
-    mission = Mission.from_file(REFERENCE)
-    req = PlanRequest.initial(mission, oracle=True)
-    plan = make_planner("dwa", mission).plan(req)
-    assert plan.usable and plan.status is not SolveStatus.IMPROVED
-    later = replace(plan, t0_s=plan.t0_s + 1.0)
-    short = replace(plan, status=SolveStatus.IMPROVED, expected_bits=plan.required_bits * 0.5)
-    shorter = replace(short, expected_bits=plan.required_bits * 0.25)
-    failed = replace(plan, status=SolveStatus.FAILED)
-    ranked = [plan, later, short, shorter, failed]  # best first
-    for i, a in enumerate(ranked):
-        for j, b in enumerate(ranked):
-            assert better(a, b) == (i < j), (i, j)
-    assert not better(failed, replace(failed, detail="another"))  # two failures: neither is better

@@ -70,10 +70,6 @@ class VisitingOrder(enum.Enum):
 
     SHORTEST = "shortest"  # the shortest tour through the nodes to the end (the paper's)
     TIMED = "timed"  # the shortest tour unless its rough timeline comes too late for a node another order reaches
-    #: where the timed order differs from the shortest tour, an SCA planner plans along both and keeps the better
-    #: plan (:meth:`companion.planning.sca.planner.CfcScaPlanner.plan`); a planner that plans once (dwa, A*) takes
-    #: the timed order
-    BEST = "best"
 
 
 class LinkLoss(enum.Enum):

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from enum import Enum
 
 import numpy as np
@@ -231,13 +231,7 @@ def tour(
     shortest = tuple(pending[i] for i in sub)
     if req.mission.planner.visiting_order is VisitingOrder.SHORTEST:
         return shortest
-    return timed_order(req, shortest, here_m, t_s)  # TIMED, and BEST in a planner that plans once
-
-
-def with_order(req: PlanRequest, order: VisitingOrder) -> PlanRequest:
-    """``req`` with its mission's ``[planner] visiting_order`` set to ``order``."""
-    m = req.mission
-    return replace(req, mission=replace(m, planner=replace(m.planner, visiting_order=order)))
+    return timed_order(req, shortest, here_m, t_s)
 
 
 def transit_slots(length_m: float, req: PlanRequest) -> int:

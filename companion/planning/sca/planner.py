@@ -23,8 +23,8 @@ from dataclasses import replace
 import numpy as np
 
 from companion.model.kinematics import KinematicState, rollout
-from companion.model.mission import Mission, VisitingOrder
-from companion.planning.corridor import InitialPath, build_legs, direct_initial_path, initial_path, with_order
+from companion.model.mission import Mission
+from companion.planning.corridor import InitialPath, direct_initial_path, initial_path
 from companion.planning.feasibility import evidence
 from companion.planning.kinematic import kinematic_limit
 from companion.planning.obstacles import correct
@@ -478,37 +478,6 @@ class CfcScaPlanner:
         return self._plan(req, refine=False, explain=False, previous=previous)
 
     def _plan(self, req: PlanRequest, refine: bool, explain: bool, previous: Plan | None = None) -> Plan:
-        """A cold plan; with ``[planner] visiting_order = "best"``, along the shortest tour and along the timed order
-        where the two differ, keeping the better (:func:`better`).
-
-        The timed order's rough timeline (:func:`companion.planning.corridor.timed_order`) is blind to the corridor
-        and to the obstacles that the SCA sees: over 200 random missions (docs/reliability-montecarlo-timed.md) it
-        completed six missions the shortest tour did not, and the shortest tour two it did not."""
-        if req.mission.planner.visiting_order is not VisitingOrder.BEST:
-            return self._plan_margins(req, refine, explain, previous)
-        shortest, timed = (with_order(req, o) for o in (VisitingOrder.SHORTEST, VisitingOrder.TIMED))
-        if build_legs(shortest)[1] == build_legs(timed)[1]:
-            return self._plan_margins(timed, refine, explain, previous)
-        t_start = time.perf_counter()
-        a = self._plan_margins(shortest, refine, explain, previous)
-        b = self._plan_margins(timed, refine, explain, previous)
-        kept = b if better(b, a) else a
-        log.info(
-            "%s: planned along both visiting orders: shortest %s (%s), timed %s (%s); kept the %s",
-            self.name,
-            a.status.value,
-            _outcome(a),
-            b.status.value,
-            _outcome(b),
-            "timed" if kept is b else "shortest",
-        )
-        return replace(
-            kept,
-            iterations=a.iterations + b.iterations,
-            solve_time_s=time.perf_counter() - t_start,
-        )
-
-    def _plan_margins(self, req: PlanRequest, refine: bool, explain: bool, previous: Plan | None = None) -> Plan:
         """A cold plan with the mission's uncertainty margin; where none exists with it, one without.
 
         The margin asks the node to clear the threshold k σ farther away; when that cannot be flown
@@ -759,35 +728,6 @@ class CfcScaPlanner:
         states = np.hstack([st.position_m, st.velocity_m_s * factor, st.acceleration_m_s2 * factor**2])
         guess = prob.guess(states, np.zeros((prob.n, 3)))
         return iteration.run(self.name, req, prob, active, ref, guess, iterations, True, self._sigmas, robust)
-
-
-def _shortfall_bits(plan: Plan) -> float:
-    """The data (bit) ``plan`` expects to miss, over every node."""
-    return float(np.maximum(plan.required_bits - plan.expected_bits, 0.0).sum())
-
-
-def _outcome(plan: Plan) -> str:
-    if not plan.usable:
-        return plan.detail
-    if plan.status is SolveStatus.IMPROVED:
-        return f"{_shortfall_bits(plan) / 1e3:.1f} kbit short"
-    return f"arrives at {plan.mission_time_s:.1f} s"
-
-
-def better(a: Plan, b: Plan) -> bool:
-    """Whether plan ``a`` is better than plan ``b`` of the same request: fit to fly before not; collecting every
-    node's data before short of it (``improved``); then the earlier arrival, or among plans short of data the less
-    short (ties: ``b``)."""
-    if a.usable != b.usable:
-        return a.usable
-    if not a.usable:
-        return False
-    a_short, b_short = a.status is SolveStatus.IMPROVED, b.status is SolveStatus.IMPROVED
-    if a_short != b_short:
-        return b_short
-    if a_short:
-        return _shortfall_bits(a) < _shortfall_bits(b)
-    return a.mission_time_s < b.mission_time_s
 
 
 def _counted(stats: dict, cfg: ScaConfig, active: int, att: Attempt) -> Attempt:
