@@ -99,6 +99,9 @@ class TrackerConfig:
     stationary_psd: float = 0.05
     switch_rate_hz: float = 0.01
     prior: tuple[float, float, float] = (0.4, 0.3, 0.3)
+    #: the constant-velocity prediction holds a track still whose horizontal velocity is within this many σ of
+    #: zero (its own velocity covariance; 0: never): see :meth:`TrackPrediction.velocity_m_s`
+    still_sigmas: float = 3.0
 
     @classmethod
     def for_mission(cls, mission: Mission) -> TrackerConfig:
@@ -106,7 +109,7 @@ class TrackerConfig:
         return cls(kind=mission.planner.prediction)
 
     def __post_init__(self) -> None:
-        values = (self.accel_psd, self.manoeuvre_psd, self.stationary_psd, self.switch_rate_hz)
+        values = (self.accel_psd, self.manoeuvre_psd, self.stationary_psd, self.switch_rate_hz, self.still_sigmas)
         if min(values) < 0.0 or not all(math.isfinite(v) for v in values):
             raise ValueError(f"tracker noise and switch rate must be finite and ≥ 0, got {values}")
         if len(self.prior) != len(HYPOTHESES) or min(self.prior) <= 0.0 or abs(sum(self.prior) - 1.0) > 1e-9:
@@ -265,7 +268,8 @@ def innovation_distance(
 ) -> float:
     """Mahalanobis distance of a report from the track's prediction (horizontal).
 
-    From the prediction's closed-form moments (:meth:`TrackPrediction.moments`), which equal :func:`propagate`'s:
+    From the prediction's closed-form moments (:meth:`TrackPrediction.moments`), which equal :func:`propagate`'s
+    (but for a velocity held still, :meth:`TrackPrediction.velocity_m_s`: between two reports a few centimetres):
     the ingest gates every report with it, a flood of them included, so it stays cheap."""
     mean, cov = TrackPrediction(track, config).moments(np.array([float(stamp_s)]))  # (no earlier than the track)
     s2 = cov[0, :2, :2] + np.eye(2) * max(position_sigma_m, 1e-3) ** 2
@@ -288,7 +292,7 @@ class TrackPrediction:
             modes = _modes_of(tr, cfg)
             hyps, means, covs, probs = HYPOTHESES, modes.means, modes.covariances, modes.probabilities
         else:
-            x = np.concatenate([tr.position_m, tr.velocity_m_s])
+            x = np.concatenate([tr.position_m, self.velocity_m_s()])
             hyps, means, covs, probs = (Hypothesis.CONSTANT_VELOCITY,), x[None], tr.covariance[None], np.ones(1)
         i3, d = np.eye(3), dt[:, None, None]
         pos, cov = [], []
@@ -303,6 +307,26 @@ class TrackPrediction:
             # [I dt·I] P [I dt·I]ᵀ + the white-acceleration process noise's position block (see _f_q)
             cov.append(p_pp + d * (p_pv + p_pv.T) + d**2 * p_vv + d**3 / 3.0 * q * i3)
         return np.array(pos), np.array(cov), probs
+
+    def velocity_m_s(self) -> np.ndarray:
+        """The constant-velocity prediction's velocity (3,) m/s ENU: the track's, or zero where its horizontal part
+        is within ``still_sigmas`` of zero by its own covariance (squared Mahalanobis distance below k², two degrees
+        of freedom: k = 3 is a 1.1 % chance that a still entity's noise looks like a velocity).
+
+        A still node's or jammer's track carries a velocity that is noise (about 0.1 m/s after 13 s of reports at
+        2 Hz, σ 2 m), and the plan extrapolates it over the whole horizon: 20 m and more where the mission is long,
+        enough to move a jammer onto a node's corridor. The covariance is kept, so the plan's uncertainty (the
+        margin, the feasibility evidence) still grows with the velocity's. A velocity that clears k σ is the
+        track's, unchanged.
+        """
+        v = self.track.velocity_m_s
+        k = self.config.still_sigmas
+        if k <= 0.0:
+            return v
+        maha2, det = _horizontal_mahalanobis2(self.track.covariance[3:5, 3:5], v[:2])
+        if det > 0.0 and maha2 < k * k:
+            return np.zeros(3)
+        return v
 
     def moments(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Predicted position (T, 3) m ENU and its covariance (T, 3, 3) m² at mission times t (T,) s."""
