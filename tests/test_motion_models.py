@@ -153,3 +153,49 @@ def test_propagate_without_time_is_identity() -> None:
     same = propagate(track, 5.0, TrackerConfig())
     np.testing.assert_allclose(same.position_m, track.position_m)
     np.testing.assert_allclose(same.covariance, track.covariance)
+
+
+def _track_of(truth: motion.MotionModel, seed: int, seconds: float = 13.0) -> Track:
+    """A constant-velocity track of ``truth`` from 2 Hz reports with 2 m noise over ``seconds``."""
+    rng = np.random.default_rng(seed)
+    track = None
+    for k in range(int(seconds * 2.0) + 1):
+        t = 0.5 * k
+        z = truth.position_m(np.array([t]))[0] + np.r_[rng.normal(0, 2.0, 2), 0.0]
+        track = Track.start(z, t) if track is None else update(track, z, 2.0, t)
+    assert track is not None
+    return track
+
+
+def test_a_velocity_within_three_sigma_of_zero_is_held_still_and_a_clear_one_is_not() -> None:
+    cov = np.diag([4.0] * 3 + [0.09] * 3)  # σ_v 0.3 m/s
+    noise = Track(np.array([5.0, 5.0, 0.0]), np.array([0.5, -0.4, 0.0]), cov, 0.0, 26)  # 2.1 σ
+    moving = Track(np.array([5.0, 5.0, 0.0]), np.array([1.0, -0.5, 0.0]), cov, 0.0, 26)  # 3.7 σ
+    ahead = np.array([0.0, 200.0])
+    np.testing.assert_allclose(TrackPrediction(noise).position_m(ahead), [[5.0, 5.0, 0.0]] * 2)
+    np.testing.assert_allclose(TrackPrediction(moving).position_m(ahead)[1], [205.0, -95.0, 0.0])
+    never = TrackerConfig(still_sigmas=0.0)
+    np.testing.assert_allclose(TrackPrediction(noise, never).position_m(ahead)[1], [105.0, -75.0, 0.0])
+    # the covariance is the track's either way: a still prediction is no more certain for being held
+    np.testing.assert_allclose(
+        TrackPrediction(noise).covariance_m2(ahead), TrackPrediction(noise, never).covariance_m2(ahead)
+    )
+
+
+def test_still_entities_are_predicted_where_they_are_and_moving_ones_keep_their_velocity() -> None:
+    still = motion.Static((300.0, -200.0, 0.0))
+    slow = motion.ConstantVelocity((300.0, -200.0, 0.0), (1.1, -0.2, 0.0))
+    t_ahead = 13.0 + 200.0
+    held, errors_m, drift_m = 0, [], []
+    for seed in range(50):
+        track = _track_of(still, seed)
+        p = TrackPrediction(track).position_m(np.array([t_ahead]))[0]
+        q = TrackPrediction(track, TrackerConfig(still_sigmas=0.0)).position_m(np.array([t_ahead]))[0]
+        held += bool(np.allclose(p[:2], track.position_m[:2]))
+        errors_m.append(np.linalg.norm(p - still.position_m(np.array([t_ahead]))[0]))
+        drift_m.append(np.linalg.norm(q - still.position_m(np.array([t_ahead]))[0]))
+        moving = _track_of(slow, seed)
+        v = TrackPrediction(moving).velocity_m_s()
+        np.testing.assert_array_equal(v, moving.velocity_m_s)  # 1.1 m/s is far beyond 3 σ after 13 s
+    assert held >= 45  # k = 3: a still entity looks moving in about 1 % of tracks
+    assert np.median(errors_m) < 2.0 < np.median(drift_m)  # its noise velocity, extrapolated, is metres off

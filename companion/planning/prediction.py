@@ -313,9 +313,10 @@ class TrackPrediction:
         is within ``still_sigmas`` of zero by its own covariance (squared Mahalanobis distance below k², two degrees
         of freedom: k = 3 is a 1.1 % chance that a still entity's noise looks like a velocity).
 
-        A still node's or jammer's track carries a velocity that is noise (about 0.1 m/s after 13 s of reports at
-        2 Hz, σ 2 m), and the plan extrapolates it over the whole horizon: 20 m and more where the mission is long,
-        enough to move a jammer onto a node's corridor. The covariance is kept, so the plan's uncertainty (the
+        A still node's or jammer's track carries a velocity that is noise (its σ 0.23 m/s after 13 s of reports at
+        2 Hz with 2 m noise), and the plan extrapolates it over the whole horizon: 200 s ahead, the median of 50
+        such tracks was 24 m off, enough to move a jammer onto a node's corridor; held still, 0.7 m
+        (``tests/test_motion_models.py``). The covariance is kept, so the plan's uncertainty (the
         margin, the feasibility evidence) still grows with the velocity's. A velocity that clears k σ is the
         track's, unchanged.
         """
