@@ -9,7 +9,10 @@ the mission's report rate with Gaussian noise σ and dropout, and tracked by the
 companion's own tracker (``companion.planning.prediction``) with each
 ``[planner] prediction``; the table is the RMS horizontal error of the prediction
 ``ahead`` seconds after each report (after a 20 s warm-up) against the truth
-motion model. Every comparison in the report is computed from the table.
+motion model. A second table weighs the prediction's velocity decay
+(``TrackerConfig.velocity_decay_s``) against constant velocity minutes ahead, over
+every node and jammer of the random campaign's first ``--drawn`` missions (seed 1),
+by motion kind. Every comparison in the report is computed from the tables.
 """
 
 from __future__ import annotations
@@ -28,6 +31,10 @@ from companion.model.mission import Mission, Prediction  # noqa: E402
 from companion.planning.prediction import Track, TrackerConfig, TrackPrediction, update  # noqa: E402
 
 AHEAD_S = (1.0, 5.0, 10.0, 20.0)
+#: the long-horizon table: seconds ahead, track ages (s of reports), velocity decays compared (0: constant velocity)
+LONG_AHEAD_S = (30.0, 60.0, 100.0, 200.0)
+TRACK_AGES_S = (13.0, 60.0)
+DECAYS_S = (0.0, 50.0, 100.0, 200.0)
 
 
 def rms_errors_m(
@@ -52,6 +59,74 @@ def rms_errors_m(
     return {h: float(np.sqrt(np.mean(np.square(v)))) for h, v in errs.items()}
 
 
+def long_horizon_errors_m(drawn: int) -> dict[tuple[str, float, float], np.ndarray]:
+    """Mean horizontal error (m) at :data:`LONG_AHEAD_S` of each velocity decay, per (motion kind, track age,
+    decay), over every node and jammer of the random campaign's first ``drawn`` missions (seed 1): tracks from
+    2 Hz reports with 2 m noise (the campaign's sensing), the still rule on, as the companion predicts."""
+    from sim.campaigns.montecarlo import draw
+
+    acc: dict[tuple[str, float, float], list[np.ndarray]] = {}
+    ahead = np.array(LONG_AHEAD_S)
+    for k in range(drawn):
+        mission = Mission.from_dict(draw(1, k), f"random-1-{k:04d}")
+        rng = np.random.default_rng(k)
+        nodes, jammers = motion.truth_models(mission)
+        specs = [*mission.nodes, *mission.jammers]
+        for spec, truth in zip(specs, [*nodes, *jammers], strict=True):
+            for age_s in TRACK_AGES_S:
+                track = None
+                for i in range(int(age_s * 2.0) + 1):
+                    t = 0.5 * i
+                    z = truth.position_m(np.array([t]))[0] + np.r_[rng.normal(0.0, 2.0, 2), 0.0]
+                    track = Track.start(z, t) if track is None else update(track, z, 2.0, t)
+                assert track is not None
+                t_s = track.stamp_s + ahead
+                true = truth.position_m(t_s)
+                for tau in DECAYS_S:
+                    p = TrackPrediction(track, TrackerConfig(velocity_decay_s=tau)).position_m(t_s)
+                    err = np.linalg.norm((p - true)[:, :2], axis=1)
+                    for kind in (spec.motion.kind.value, "all"):
+                        acc.setdefault((kind, age_s, tau), []).append(err)
+    return {key: np.mean(v, axis=0) for key, v in acc.items()}
+
+
+def long_horizon_lines(drawn: int) -> list[str]:
+    """The long-horizon table and its comparisons (the default decay against constant velocity)."""
+    table = long_horizon_errors_m(drawn)
+    default = TrackerConfig().velocity_decay_s
+    kinds = [*sorted({k for k, _, _ in table if k != "all"}), "all"]
+    lines = [
+        "",
+        "## Minutes ahead: constant velocity against a decaying velocity",
+        "",
+        f"Every node and jammer of the random campaign's first {drawn} missions (seed 1), tracked from 2 Hz reports "
+        "with 2 m noise for the given time, then predicted with the velocity decaying over τ "
+        "(`TrackerConfig.velocity_decay_s`; τ 0 is constant velocity); mean horizontal error (m) at "
+        + ", ".join(f"{h:g}" for h in LONG_AHEAD_S)
+        + f" s ahead. The companion's default is τ = {default:g} s.",
+        "",
+        "| kind | track (s) | " + " | ".join(f"τ {tau:g} s" for tau in DECAYS_S) + " |",
+        "|---|---|" + "---|" * len(DECAYS_S),
+    ]
+    for kind in kinds:
+        for age in TRACK_AGES_S:
+            cells = [" / ".join(f"{e:.0f}" for e in table[(kind, age, tau)]) for tau in DECAYS_S]
+            lines.append(f"| {kind} | {age:g} | " + " | ".join(cells) + " |")
+    lines += ["", f"τ = {default:g} s against constant velocity, {LONG_AHEAD_S[-1]:g} s ahead:", ""]
+    for kind in kinds:
+        for age in TRACK_AGES_S:
+            cv, dec = table[(kind, age, 0.0)][-1], table[(kind, age, default)][-1]
+            lines.append(f"- {kind}, {age:g} s track: {dec:.0f} m against {cv:.0f} m ({dec / cv:.0%}).")
+    for age in TRACK_AGES_S:
+        best = min(DECAYS_S, key=lambda tau: float(np.mean(table[("all", age, tau)])))
+        lines.append(
+            f"- Over every kind and horizon, {age:g} s tracks: the lowest mean error is τ = {best:g} s "
+            f"({np.mean(table[('all', age, best)]):.0f} m; constant velocity "
+            f"{np.mean(table[('all', age, 0.0)]):.0f} m)."
+        )
+    return lines
+
+
 def truths(mission: Mission, seed: int) -> dict[str, motion.MotionModel]:
     rng = np.random.default_rng(seed)
     out = {f"{n.id} ({n.motion.kind.value})": motion.from_mission(n.position_m, n.motion, rng) for n in mission.nodes}
@@ -65,6 +140,7 @@ def main() -> int:
     parser.add_argument("--sigmas", default="2,20", help="report noise σ, m (comma-separated)")
     parser.add_argument("--dropout", type=float, default=0.0)
     parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--drawn", type=int, default=200, help="random missions in the long-horizon table")
     parser.add_argument("--docs", default=None, help="write the Markdown report here")
     args = parser.parse_args()
     mission = Mission.from_file(args.mission)
@@ -109,6 +185,7 @@ def main() -> int:
         "",
         f"The IMM predicts better in {len(better)} of {len(better) + len(worse)} (σ, entity) pairs at 5 s ahead.",
     ]
+    lines += long_horizon_lines(args.drawn)
     text = "\n".join(lines) + "\n"
     print(text)
     if args.docs:

@@ -172,13 +172,14 @@ def test_a_velocity_within_three_sigma_of_zero_is_held_still_and_a_clear_one_is_
     noise = Track(np.array([5.0, 5.0, 0.0]), np.array([0.5, -0.4, 0.0]), cov, 0.0, 26)  # 2.1 σ
     moving = Track(np.array([5.0, 5.0, 0.0]), np.array([1.0, -0.5, 0.0]), cov, 0.0, 26)  # 3.7 σ
     ahead = np.array([0.0, 200.0])
-    np.testing.assert_allclose(TrackPrediction(noise).position_m(ahead), [[5.0, 5.0, 0.0]] * 2)
-    np.testing.assert_allclose(TrackPrediction(moving).position_m(ahead)[1], [205.0, -95.0, 0.0])
-    never = TrackerConfig(still_sigmas=0.0)
+    cv = TrackerConfig(velocity_decay_s=0.0)
+    np.testing.assert_allclose(TrackPrediction(noise, cv).position_m(ahead), [[5.0, 5.0, 0.0]] * 2)
+    np.testing.assert_allclose(TrackPrediction(moving, cv).position_m(ahead)[1], [205.0, -95.0, 0.0])
+    never = TrackerConfig(still_sigmas=0.0, velocity_decay_s=0.0)
     np.testing.assert_allclose(TrackPrediction(noise, never).position_m(ahead)[1], [105.0, -75.0, 0.0])
     # the covariance is the track's either way: a still prediction is no more certain for being held
     np.testing.assert_allclose(
-        TrackPrediction(noise).covariance_m2(ahead), TrackPrediction(noise, never).covariance_m2(ahead)
+        TrackPrediction(noise, cv).covariance_m2(ahead), TrackPrediction(noise, never).covariance_m2(ahead)
     )
 
 
@@ -199,3 +200,33 @@ def test_still_entities_are_predicted_where_they_are_and_moving_ones_keep_their_
         np.testing.assert_array_equal(v, moving.velocity_m_s)  # 1.1 m/s is far beyond 3 σ after 13 s
     assert held >= 45  # k = 3: a still entity looks moving in about 1 % of tracks
     assert np.median(errors_m) < 2.0 < np.median(drift_m)  # its noise velocity, extrapolated, is metres off
+
+
+def test_a_decaying_velocity_bounds_the_reach_and_predicts_loops_better_than_constant_velocity() -> None:
+    cov = np.diag([4.0] * 3 + [0.01] * 3)
+    track = Track(np.array([10.0, 0.0, 0.0]), np.array([2.0, 0.0, 0.0]), cov, 0.0, 60)
+    cv, decay = TrackerConfig(velocity_decay_s=0.0), TrackerConfig(velocity_decay_s=100.0)
+    ahead = np.array([0.0, 1.0, 100.0, 1e6])
+    # known answers: x + v τ (1 − e^(−t/τ)); about v t at first, v τ = 200 m at most
+    np.testing.assert_allclose(
+        TrackPrediction(track, decay).position_m(ahead)[:, 0],
+        [10.0, 10.0 + 200.0 * (1.0 - np.exp(-0.01)), 10.0 + 200.0 * (1.0 - np.exp(-1.0)), 210.0],
+        rtol=1e-12,
+    )
+    np.testing.assert_allclose(TrackPrediction(track, cv).position_m(ahead)[:3, 0], [10.0, 12.0, 210.0])
+    # the covariance is the constant-velocity filter's: a bounded mean is no more certain
+    np.testing.assert_allclose(
+        TrackPrediction(track, decay).covariance_m2(ahead), TrackPrediction(track, cv).covariance_m2(ahead)
+    )
+    # a node looping on waypoints, a minute and more ahead: the decaying velocity stays near the loop
+    loop = motion.Waypoints((450.0, 300.0, 0.0), ((400.0, 350.0, 0.0), (350.0, 250.0, 0.0)), 3.0, True)
+    t_ahead = 13.0 + np.array([60.0, 100.0, 200.0])
+    errors = {0.0: [], 100.0: []}
+    for seed in range(20):
+        tr = _track_of(loop, seed)
+        for tau, e in errors.items():
+            p = TrackPrediction(tr, TrackerConfig(velocity_decay_s=tau)).position_m(t_ahead)
+            e.append(np.linalg.norm(p - loop.position_m(t_ahead), axis=1))
+    assert np.all(np.mean(errors[100.0], axis=0) < np.array([0.9, 0.7, 0.5]) * np.mean(errors[0.0], axis=0))
+    with pytest.raises(ValueError):
+        TrackerConfig(velocity_decay_s=-1.0)

@@ -7,7 +7,11 @@ Kalman filter fed by noisy position reports, and predict positions *with their
 covariance* over the planning horizon. Two trackers (:class:`TrackerKind`):
 
 * ``CONSTANT_VELOCITY``: one constant-velocity filter with white-acceleration
-  process noise (the paper's linear model).
+  process noise (the paper's linear model). Its prediction holds a track still
+  whose velocity is noise (``still_sigmas``) and lets the velocity decay over
+  ``velocity_decay_s`` minutes ahead (the mean of a velocity that decorrelates:
+  a random walk's heading, a loop's corners), which bounds how far a track is
+  extrapolated; the covariance stays the filter's.
 * ``IMM``: an interacting multiple model bank of three hypotheses
   (:class:`Hypothesis`): constant velocity (low process noise), manoeuvring
   (constant velocity with high process noise: turns at waypoints, a random
@@ -102,6 +106,12 @@ class TrackerConfig:
     #: the constant-velocity prediction holds a track still whose horizontal velocity is within this many σ of
     #: zero (its own velocity covariance; 0: never): see :meth:`TrackPrediction.velocity_m_s`
     still_sigmas: float = 3.0
+    #: the predicted velocity decays over this time constant (s; 0: never, constant velocity): see
+    #: :meth:`TrackPrediction.displacement_s`. 100 s: the lowest mean error 30–200 s ahead over the random
+    #: campaign's nodes and jammers (docs/prediction.md), five times constant velocity's on the ones that do move
+    #: straight but half on looping ones; random-1-0104's first plan, short of data with constant velocity (a
+    #: looping node extrapolated out of the geofence, a looping jammer onto the end), collects everything with it
+    velocity_decay_s: float = 100.0
 
     @classmethod
     def for_mission(cls, mission: Mission) -> TrackerConfig:
@@ -109,7 +119,14 @@ class TrackerConfig:
         return cls(kind=mission.planner.prediction)
 
     def __post_init__(self) -> None:
-        values = (self.accel_psd, self.manoeuvre_psd, self.stationary_psd, self.switch_rate_hz, self.still_sigmas)
+        values = (
+            self.accel_psd,
+            self.manoeuvre_psd,
+            self.stationary_psd,
+            self.switch_rate_hz,
+            self.still_sigmas,
+            self.velocity_decay_s,
+        )
         if min(values) < 0.0 or not all(math.isfinite(v) for v in values):
             raise ValueError(f"tracker noise and switch rate must be finite and ≥ 0, got {values}")
         if len(self.prior) != len(HYPOTHESES) or min(self.prior) <= 0.0 or abs(sum(self.prior) - 1.0) > 1e-9:
@@ -295,6 +312,7 @@ class TrackPrediction:
             x = np.concatenate([tr.position_m, self.velocity_m_s()])
             hyps, means, covs, probs = (Hypothesis.CONSTANT_VELOCITY,), x[None], tr.covariance[None], np.ones(1)
         i3, d = np.eye(3), dt[:, None, None]
+        g = self.displacement_s(dt)[:, None]
         pos, cov = [], []
         for hyp, x, c in zip(hyps, means, covs, strict=True):
             if hyp is Hypothesis.STATIONARY:
@@ -303,10 +321,21 @@ class TrackPrediction:
                 continue
             q = cfg.accel_psd if hyp is Hypothesis.CONSTANT_VELOCITY else cfg.manoeuvre_psd
             p_pp, p_pv, p_vv = c[:3, :3], c[:3, 3:], c[3:, 3:]
-            pos.append(x[:3] + dt[:, None] * x[3:])
-            # [I dt·I] P [I dt·I]ᵀ + the white-acceleration process noise's position block (see _f_q)
+            pos.append(x[:3] + g * x[3:])
+            # [I dt·I] P [I dt·I]ᵀ + the white-acceleration process noise's position block (see _f_q): the
+            # constant-velocity filter's, for a decaying mean too (it is no more certain for being bounded)
             cov.append(p_pp + d * (p_pv + p_pv.T) + d**2 * p_vv + d**3 / 3.0 * q * i3)
         return np.array(pos), np.array(cov), probs
+
+    def displacement_s(self, dt_s: np.ndarray) -> np.ndarray:
+        """How far the track's velocity carries it in ``dt_s`` (T,) s, in seconds of that velocity (T,): ``dt`` at
+        constant velocity, ``τ (1 − e^(−dt/τ))`` with ``velocity_decay_s`` τ > 0, the mean of a velocity that
+        decorrelates over τ (an Ornstein–Uhlenbeck velocity; a random walk's turning and a loop's corners do).
+        It bounds a prediction's reach at v τ: a node looping on waypoints, extrapolated at constant velocity, is
+        hundreds of metres off the loop minutes ahead."""
+        tau = self.config.velocity_decay_s
+        dt = np.asarray(dt_s, dtype=float)
+        return dt if tau <= 0.0 else tau * -np.expm1(-dt / tau)
 
     def velocity_m_s(self) -> np.ndarray:
         """The constant-velocity prediction's velocity (3,) m/s ENU: the track's, or zero where its horizontal part
