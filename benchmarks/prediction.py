@@ -35,6 +35,8 @@ AHEAD_S = (1.0, 5.0, 10.0, 20.0)
 LONG_AHEAD_S = (30.0, 60.0, 100.0, 200.0)
 TRACK_AGES_S = (13.0, 60.0)
 DECAYS_S = (0.0, 50.0, 100.0, 200.0)
+#: the decay the comparisons weigh against constant velocity (the one the random campaign was flown with)
+TRIED_DECAY_S = 100.0
 
 
 def rms_errors_m(
@@ -91,9 +93,9 @@ def long_horizon_errors_m(drawn: int) -> dict[tuple[str, float, float], np.ndarr
 
 
 def long_horizon_lines(drawn: int) -> list[str]:
-    """The long-horizon table and its comparisons (the default decay against constant velocity)."""
+    """The long-horizon table and its comparisons (:data:`TRIED_DECAY_S` against constant velocity)."""
     table = long_horizon_errors_m(drawn)
-    default = TrackerConfig().velocity_decay_s
+    default, tried = TrackerConfig().velocity_decay_s, TRIED_DECAY_S
     kinds = [*sorted({k for k, _, _ in table if k != "all"}), "all"]
     lines = [
         "",
@@ -112,10 +114,10 @@ def long_horizon_lines(drawn: int) -> list[str]:
         for age in TRACK_AGES_S:
             cells = [" / ".join(f"{e:.0f}" for e in table[(kind, age, tau)]) for tau in DECAYS_S]
             lines.append(f"| {kind} | {age:g} | " + " | ".join(cells) + " |")
-    lines += ["", f"τ = {default:g} s against constant velocity, {LONG_AHEAD_S[-1]:g} s ahead:", ""]
+    lines += ["", f"τ = {tried:g} s against constant velocity, {LONG_AHEAD_S[-1]:g} s ahead:", ""]
     for kind in kinds:
         for age in TRACK_AGES_S:
-            cv, dec = table[(kind, age, 0.0)][-1], table[(kind, age, default)][-1]
+            cv, dec = table[(kind, age, 0.0)][-1], table[(kind, age, tried)][-1]
             lines.append(f"- {kind}, {age:g} s track: {dec:.0f} m against {cv:.0f} m ({dec / cv:.0%}).")
     for age in TRACK_AGES_S:
         best = min(DECAYS_S, key=lambda tau: float(np.mean(table[("all", age, tau)])))

@@ -8,8 +8,8 @@ covariance* over the planning horizon. Two trackers (:class:`TrackerKind`):
 
 * ``CONSTANT_VELOCITY``: one constant-velocity filter with white-acceleration
   process noise (the paper's linear model). Its prediction holds a track still
-  whose velocity is noise (``still_sigmas``) and lets the velocity decay over
-  ``velocity_decay_s`` minutes ahead (the mean of a velocity that decorrelates:
+  whose velocity is noise (``still_sigmas``); with ``velocity_decay_s`` it lets
+  the velocity decay minutes ahead (the mean of a velocity that decorrelates:
   a random walk's heading, a loop's corners), which bounds how far a track is
   extrapolated; the covariance stays the filter's.
 * ``IMM``: an interacting multiple model bank of three hypotheses
@@ -106,12 +106,12 @@ class TrackerConfig:
     #: the constant-velocity prediction holds a track still whose horizontal velocity is within this many σ of
     #: zero (its own velocity covariance; 0: never): see :meth:`TrackPrediction.velocity_m_s`
     still_sigmas: float = 3.0
-    #: the predicted velocity decays over this time constant (s; 0: never, constant velocity): see
-    #: :meth:`TrackPrediction.displacement_s`. 100 s: the lowest mean error 30–200 s ahead over the random
-    #: campaign's nodes and jammers (docs/prediction.md), five times constant velocity's on the ones that do move
-    #: straight but half on looping ones; random-1-0104's first plan, short of data with constant velocity (a
-    #: looping node extrapolated out of the geofence, a looping jammer onto the end), collects everything with it
-    velocity_decay_s: float = 100.0
+    #: the predicted velocity decays over this time constant (s; 0, the default: never, constant velocity): see
+    #: :meth:`TrackPrediction.displacement_s`. 100 s has the lowest mean error 30–200 s ahead over the random
+    #: campaign's nodes and jammers (docs/prediction.md: six times constant velocity's on the ones that move
+    #: straight, half on looping ones) and completes random-1-0104, but the timed-order campaign flown with it
+    #: completed 195 of 200 against 197 without (README): measured, not the default
+    velocity_decay_s: float = 0.0
 
     @classmethod
     def for_mission(cls, mission: Mission) -> TrackerConfig:
