@@ -59,6 +59,13 @@ def truth_rows(out: Path) -> list[dict]:
     return [json.loads(line) for line in (out / "truth.jsonl").read_text().splitlines()]
 
 
+#: How far an autopilot's truth may sit beyond the companion's arrival radius (2 m) when it calls the mission complete:
+#: the estimate it decides on and the truth differ by centimetres. PX4 SIH, passing the end at 4 m/s and braking,
+#: drifting out at 0.16 m/s, was 1.99 m off by its truth 4 ms before the companion's call, 2.002 m 15 ms after
+#: it (CI, 2026-12-25).
+TRUTH_TOLERANCE_M = 0.1
+
+
 def check_flight(out: Path, mission_path: Path = REFERENCE, max_gap_ms: float = MAX_GAP_MS) -> dict:
     """Data, end point, obstacles, geofence, altitude and the setpoint stream, from truth.jsonl."""
     mission = mission_dict(mission_path)
@@ -76,10 +83,11 @@ def check_flight(out: Path, mission_path: Path = REFERENCE, max_gap_ms: float = 
         assert got >= node["data_bits"]
     # at end_m, at rest, when the companion called it complete
     # (within 0.3 s after: an external autopilot's truth is its 10 Hz GLOBAL_POSITION_INT, later than the
-    # companion's 50 Hz local position; ArduCopter's showed 0.51 m/s at the instant, 0.02 m/s 0.2 s on)
+    # companion's 50 Hz local position; ArduCopter's showed 0.51 m/s at the instant, 0.02 m/s 0.2 s on), and within
+    # the companion's 2 m by TRUTH_TOLERANCE_M: it decides on the autopilot's estimate, not on the truth
     k0, k1 = int(np.searchsorted(wall, done)), int(np.searchsorted(wall, done + 0.3))
     at_end = [
-        np.linalg.norm(pos[k] - mission["uav"]["end_m"]) <= 2.0 and np.linalg.norm(vel[k]) < 0.5
+        np.linalg.norm(pos[k] - mission["uav"]["end_m"]) <= 2.0 + TRUTH_TOLERANCE_M and np.linalg.norm(vel[k]) < 0.5
         for k in range(k0, max(k1, k0 + 1))
     ]
     assert any(at_end)
