@@ -28,7 +28,13 @@ sys.path.insert(0, str(ROOT))
 
 from companion.model import motion  # noqa: E402
 from companion.model.mission import Mission, Prediction  # noqa: E402
-from companion.planning.prediction import Track, TrackerConfig, TrackPrediction, update  # noqa: E402
+from companion.planning.prediction import (  # noqa: E402
+    Track,
+    TrackerConfig,
+    TrackPrediction,
+    track_of_reports,
+    update,
+)
 
 AHEAD_S = (1.0, 5.0, 10.0, 20.0)
 #: the long-horizon table: seconds ahead, track ages (s of reports), velocity decays compared (0: constant velocity)
@@ -61,6 +67,14 @@ def rms_errors_m(
     return {h: float(np.sqrt(np.mean(np.square(v)))) for h, v in errs.items()}
 
 
+def noisy_reports(truth: motion.MotionModel, seconds: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """2 Hz position reports of ``truth`` with 2 m horizontal noise over ``seconds`` from 0 (the campaign's
+    sensing): positions (N, 3) m ENU and times (N,) s."""
+    t_s = 0.5 * np.arange(int(seconds * 2.0) + 1)
+    noise = rng.normal(0.0, 2.0, (t_s.size, 2))
+    return truth.position_m(t_s) + np.c_[noise, np.zeros(t_s.size)], t_s
+
+
 def long_horizon_errors_m(drawn: int) -> dict[tuple[str, float, float], np.ndarray]:
     """Mean horizontal error (m) at :data:`LONG_AHEAD_S` of each velocity decay, per (motion kind, track age,
     decay), over every node and jammer of the random campaign's first ``drawn`` missions (seed 1): tracks from
@@ -76,12 +90,7 @@ def long_horizon_errors_m(drawn: int) -> dict[tuple[str, float, float], np.ndarr
         specs = [*mission.nodes, *mission.jammers]
         for spec, truth in zip(specs, [*nodes, *jammers], strict=True):
             for age_s in TRACK_AGES_S:
-                track = None
-                for i in range(int(age_s * 2.0) + 1):
-                    t = 0.5 * i
-                    z = truth.position_m(np.array([t]))[0] + np.r_[rng.normal(0.0, 2.0, 2), 0.0]
-                    track = Track.start(z, t) if track is None else update(track, z, 2.0, t)
-                assert track is not None
+                track = track_of_reports(*noisy_reports(truth, age_s, rng), 2.0)
                 t_s = track.stamp_s + ahead
                 true = truth.position_m(t_s)
                 for tau in DECAYS_S:

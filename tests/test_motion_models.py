@@ -14,6 +14,7 @@ from companion.planning.prediction import (
     TrackerKind,
     TrackPrediction,
     propagate,
+    track_of_reports,
     update,
 )
 
@@ -134,11 +135,19 @@ def test_kalman_tracker_recovers_constant_velocity() -> None:
     rng = np.random.default_rng(0)
     truth = motion.ConstantVelocity((450.0, 350.0, 0.0), (2.0, -1.0, 0.0))
     track = None
+    reports, stamps = [], []
     for k in range(60):  # 30 s of 2 Hz reports with 2 m noise
         t = 0.5 * k
         z = truth.position_m(np.array([t]))[0] + np.r_[rng.normal(0, 2.0, 2), 0.0]
         track = Track.start(z, t) if track is None else update(track, z, 2.0, t)
+        reports.append(z)
+        stamps.append(t)
     assert track is not None
+    # the same reports folded by track_of_reports give the same track
+    folded = track_of_reports(np.array(reports), np.array(stamps), 2.0)
+    np.testing.assert_array_equal(folded.position_m, track.position_m)
+    np.testing.assert_array_equal(folded.covariance, track.covariance)
+    assert folded.updates == track.updates
     np.testing.assert_allclose(track.velocity_m_s[:2], [2.0, -1.0], atol=0.35)  # ≈ 3σ at q = 0.01
     pred = TrackPrediction(track)
     future = pred.position_m(np.array([track.stamp_s + 20.0]))[0]
@@ -158,13 +167,9 @@ def test_propagate_without_time_is_identity() -> None:
 def _track_of(truth: motion.MotionModel, seed: int, seconds: float = 13.0) -> Track:
     """A constant-velocity track of ``truth`` from 2 Hz reports with 2 m noise over ``seconds``."""
     rng = np.random.default_rng(seed)
-    track = None
-    for k in range(int(seconds * 2.0) + 1):
-        t = 0.5 * k
-        z = truth.position_m(np.array([t]))[0] + np.r_[rng.normal(0, 2.0, 2), 0.0]
-        track = Track.start(z, t) if track is None else update(track, z, 2.0, t)
-    assert track is not None
-    return track
+    t_s = 0.5 * np.arange(int(seconds * 2.0) + 1)
+    noise = rng.normal(0.0, 2.0, (t_s.size, 2))
+    return track_of_reports(truth.position_m(t_s) + np.c_[noise, np.zeros(t_s.size)], t_s, 2.0)
 
 
 def test_a_velocity_within_three_sigma_of_zero_is_held_still_and_a_clear_one_is_not() -> None:

@@ -276,6 +276,19 @@ def update(
     return Track(x[:3], x[3:], cov, pred.stamp_s, track.updates + 1)
 
 
+def track_of_reports(
+    positions_m: np.ndarray, stamps_s: np.ndarray, position_sigma_m: float, config: TrackerConfig = TrackerConfig()
+) -> Track:
+    """The track that a sequence of position reports (N, 3) m ENU at times (N,) s, each with standard deviation σ
+    (m), builds: the first starts it, every later one is fused by :func:`update`."""
+    if len(positions_m) == 0:
+        raise ValueError("a track needs at least one report")
+    track = Track.start(positions_m[0], float(stamps_s[0]), position_sigma_m=position_sigma_m)
+    for z, t in zip(positions_m[1:], stamps_s[1:], strict=True):
+        track = update(track, z, position_sigma_m, float(t), config)
+    return track
+
+
 def innovation_distance(
     track: Track,
     position_m: np.ndarray,
