@@ -27,6 +27,7 @@ from companion.planning.sca.planner import (
     LONG_GRID_AFTER_S,
     SHORTEN_EVERY,
     SHORTEN_EVERY_MAX,
+    gallop_horizons,
 )
 from companion.planning.scene import PlanRequest
 
@@ -363,6 +364,64 @@ def test_a_process_keeps_the_builds_of_its_last_missions_only(reference: Mission
     gc.collect()
     assert gone() is None  # the oldest was freed
     assert convex.subproblem(missions[1], 6, cfg) is second
+
+
+def test_the_gallop_probes_growing_horizons_below_the_upper_end() -> None:
+    """Known answers: 1.1, 1.25, 1.5 and 2 × where the fastest path fell short, each at least one more than the
+    last, none at or above the upper end."""
+    assert gallop_horizons(36, 163) == [40, 45, 54, 72]
+    assert gallop_horizons(36, 72) == [40, 45, 54]
+    assert gallop_horizons(3, 100) == [4, 5, 6, 7]  # 1.1 × 3 rounds up to 4, then one more each
+    assert gallop_horizons(10, 11) == []
+
+
+def test_the_idle_builds_come_in_the_order_a_first_plan_asks_for_them(
+    reference: Mission, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """After the build before flight, the builds deferred to the idle time are the gallop's horizons in the order
+    it probes them, then the upper end, then the improving IPOPT, and only then the sizes below the search's
+    lower end (which only replans near the end use); a first plan's probes above what was built before flight
+    ask for the gallop's sizes in that same order. After the first plan, what is left above its size is dropped."""
+    from companion.flight import plancache
+    from companion.planning.sca import convex, horizons
+
+    convex.forget_built()
+    planner = make_planner("cfc-sca-fast", reference)
+    req = PlanRequest.initial(reference, oracle=True)
+    plancache.prepare(planner, req)
+    cfg = planner.cold_grid(req)
+    before = {n for n in convex.ladder_sizes(400) if convex.is_built(reference, n, cfg)}
+    order: list[tuple[int, str | None]] = []
+    init, build_solver = ConvexSubproblem.__init__, ConvexSubproblem.build_solver
+
+    def spy_init(self, mission, n, config, *args, **kwargs):
+        init(self, mission, n, config, *args, **kwargs)
+        order.append((self.n, None))
+
+    def spy_build(self, solver):
+        order.append((self.n, solver))
+        return build_solver(self, solver)
+
+    monkeypatch.setattr(ConvexSubproblem, "__init__", spy_init)
+    monkeypatch.setattr(ConvexSubproblem, "build_solver", spy_build)
+    plancache.build_deferred(planner)
+    subproblems = [n for n, solver in order if solver is None]
+    solvers = [i for i, (_, solver) in enumerate(order) if solver is not None]
+    lowest = convex.ladder_size(horizons.lowest(req, cfg))
+    small = [i for i, (n, solver) in enumerate(order) if solver is None and n < lowest]
+    assert small and solvers and max(solvers) < min(small)
+    searched = [n for n in subproblems if n >= lowest]
+    seed = intervals_for(kinematic_limit(reference, req.start.position_m).time_s, reference, cfg) + 1
+    gallop = list(dict.fromkeys(convex.ladder_size(n) for n in gallop_horizons(seed, 10**6)))
+    expected = [n for n in gallop if n not in before]
+    assert expected and searched[: len(expected)] == expected
+    # the plan's own probes above what was built before flight: the first deferred size first
+    plan = planner.plan(req)
+    probed = [convex.ladder_size(math.ceil(k / g)) for k, g, _ in plan.probes]
+    assert next(n for n in probed if n not in before) == searched[0]
+    planner.defer_replans(plan)
+    top = convex.ladder_size(intervals_for(plan.trajectory.duration_s, reference, cfg))
+    assert all(n <= top for _, n, _ in planner._deferred)
 
 
 def test_a_first_plan_after_the_idle_builds_builds_no_solver_and_its_improving_ipopt_is_capped(

@@ -150,13 +150,17 @@ class CfcScaPlanner:
         upper end of the search (the initial path's K, the paper's, or the direct
         seed's when shorter). Building is pure computation but takes seconds, so the
         companion does it before flight. The rest is deferred to the planner's idle
-        time (:meth:`build_deferred`), largest first: the upper end, where a search
-        that finds nothing near the fastest path starts, and the gallop's first
-        horizon above the seed, then the sizes below the lower end, which only
-        replans near the end of a flight use; last, for the sizes of the search
-        up to :data:`horizons.FALLBACK_MAX_INTERVALS`, the IPOPT that the tries that can
-        only improve a plan hand over to (0.15 s of the reference mission's first
-        plan when it was built there), until the first plan (see :meth:`defer_replans`).
+        time (:meth:`build_deferred`), in the order the first plan's search asks for
+        it: the gallop's horizons above the seed (:func:`gallop_horizons`), the upper
+        end, where a search that finds nothing near the fastest path starts, then, for
+        the sizes of the search up to :data:`horizons.FALLBACK_MAX_INTERVALS`, the IPOPT
+        that the tries that can only improve a plan hand over to (0.15 s of the
+        reference mission's first plan when it was built there), and last the sizes
+        below the lower end, which only replans near the end of a flight use. Until
+        2026-12-25 they were built largest first, so a five-node mission's first plan,
+        asked while the vehicle climbed, waited for the upper end (163 intervals) and
+        then built the gallop's 67 and 90 itself. The solvers not built by the first
+        plan are dropped then (see :meth:`defer_replans`).
         """
         t0 = time.perf_counter()
         path = self.initial(req)
@@ -165,15 +169,15 @@ class CfcScaPlanner:
         direct = None if self.fixed_horizon else self._direct_seed(req, cfg)
         # where a search that finds nothing near the fastest path starts: the shorter seed (see _seeded_search)
         upper = ladder_size(min(n_hi, direct[0]) if direct is not None else n_hi)
-        later = [upper]
+        later = []
         if _at_rest(req) and not self.fixed_horizon:  # the seed of the search from a start at rest (seconds of IPOPT)
             limit = kinematic_limit(self.mission, req.start.position_m)
-            # the seed's two probes and the search below them (see _kinematic_seed); the first horizon above
-            # them (see _gallop) is deferred, and the sizes of the horizons beyond are built only if the search
-            # gets there
+            # the seed's two probes and the search below them (see _kinematic_seed); the gallop's horizons above
+            # them (see _gallop) are deferred
             seed = intervals_for(limit.time_s, self.mission, cfg) + 1
             top = min(top, seed)
-            later.append(ladder_size(min(n_hi, math.ceil(seed * GALLOP[0]))))
+            later = [ladder_size(n) for n in gallop_horizons(seed, n_hi)]
+        later.append(upper)
         # every ladder size from the lowest a probe can ask for up to there: building one costs more than a solve
         # (built here, before flight, they are off the first plan's critical path)
         lowest = ladder_size(max(1, horizons.lowest(req, cfg)))
@@ -181,10 +185,18 @@ class CfcScaPlanner:
         for size in sizes:
             if size >= lowest:
                 self.problem(cfg, size)
-        self._defer(cfg, [*later, *(size for size in sizes if size < lowest)])
+        # ahead of anything deferred before, in the order the first plan's search asks for them (a first plan
+        # asked before they are all built waits for the one in progress and builds the rest it reaches itself):
+        # the gallop's horizons, the upper end, the improving IPOPT, then the sizes only replans use
+        queue: list[tuple[ScaConfig, int, str | None]] = [(cfg, size, None) for size in later]
         if not self.fixed_horizon:
-            searched = {size for size in sizes if size >= lowest} | set(later)
-            self._defer(cfg, sorted(s for s in searched if s <= horizons.FALLBACK_MAX_INTERVALS), IPOPT_IMPROVE)
+            # the sizes built before flight, the gallop's first and the upper end
+            searched = {size for size in sizes if size >= lowest} | set(later[:1]) | {upper}
+            improving = sorted(s for s in searched if s <= horizons.FALLBACK_MAX_INTERVALS)
+            queue += [(cfg, size, IPOPT_IMPROVE) for size in improving]
+        queue += [(cfg, size, None) for size in reversed(sizes) if size < lowest]
+        queue = list(dict.fromkeys(queue))
+        self._deferred = queue + [item for item in self._deferred if item not in set(queue)]
         return time.perf_counter() - t0
 
     def prepare_replans(self, plan: Plan) -> float:
@@ -202,10 +214,13 @@ class CfcScaPlanner:
         seconds of flight, so the companion builds them while its planner would otherwise wait. The solvers
         deferred for the first plan (see :meth:`prepare`) and not built by then are dropped: on a five-node
         mission one is 1.6–2.7 s of IPOPT's creation, which a warm replan that came meanwhile would wait for,
-        and a later cold replan that needs one creates it."""
-        self._deferred = [item for item in self._deferred if item[2] is None]
+        and a later cold replan that needs one creates it. So are the sizes deferred for the first plan's search
+        above ``plan``'s (the gallop's and the upper end it did not reach), which a warm replan would otherwise
+        wait for."""
         cfg = self.grid_of(plan)
-        self._defer(cfg, ladder_sizes(intervals_for(plan.trajectory.duration_s, self.mission, cfg)))
+        sizes = ladder_sizes(intervals_for(plan.trajectory.duration_s, self.mission, cfg))
+        self._deferred = [item for item in self._deferred if item[2] is None and item[1] <= sizes[-1]]
+        self._defer(cfg, sizes)
 
     def _defer(self, cfg: ScaConfig, sizes: list[int], solver: str | None = None) -> None:
         """Defer the build of ``sizes``, or with ``solver`` of that solver for each (the subproblem first)."""
@@ -418,11 +433,7 @@ class CfcScaPlanner:
         plan sits near the kinematic limit, so this probes fewer and smaller subproblems than bisecting down from
         the initial path's horizon; (None, n_hi, last) when none of them is feasible."""
         last: Attempt | None = None
-        base = lo
-        for grow in GALLOP:
-            n = max(lo + 1, math.ceil(base * grow))
-            if n >= n_hi:
-                break
+        for n in gallop_horizons(lo, n_hi):
             # fatrop alone, as the bisection's probes: IPOPT taking over a short horizon runs to its limit
             att = _counted(stats, cfg, n, self._probe(req, cfg, n, path_m, n, cfg.max_iterations, True, False))
             last = att
@@ -739,6 +750,17 @@ def _counted(stats: dict, cfg: ScaConfig, active: int, att: Attempt) -> Attempt:
     if att.reason.startswith("data short") and (closest is None or att.shortfall_bits < closest.shortfall_bits):
         stats["closest"] = att
     return att
+
+
+def gallop_horizons(lo: int, n_hi: int) -> list[int]:
+    """The horizons (intervals) the gallop probes above ``lo``, in order, below ``n_hi`` (see :data:`GALLOP`)."""
+    out: list[int] = []
+    for grow in GALLOP:
+        n = max((out[-1] if out else lo) + 1, math.ceil(lo * grow))
+        if n >= n_hi:
+            break
+        out.append(n)
+    return out
 
 
 def _at_rest(req: PlanRequest) -> bool:
