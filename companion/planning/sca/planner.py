@@ -195,8 +195,8 @@ class CfcScaPlanner:
             improving = sorted(s for s in searched if s <= horizons.FALLBACK_MAX_INTERVALS)
             queue += [(cfg, size, IPOPT_IMPROVE) for size in improving]
         queue += [(cfg, size, None) for size in reversed(sizes) if size < lowest]
-        queue = list(dict.fromkeys(queue))
-        self._deferred = queue + [item for item in self._deferred if item not in set(queue)]
+        queued = dict.fromkeys(queue)
+        self._deferred = [*queued, *(item for item in self._deferred if item not in queued)]
         return time.perf_counter() - t0
 
     def prepare_replans(self, plan: Plan) -> float:
