@@ -232,6 +232,34 @@ def test_a_fatrop_iterate_that_passes_the_check_is_flown_without_ipopt(
     assert all(what != "default" for what, _ in events), "warm replans solve fatrop first, then IPOPT if needed"
 
 
+def test_ipopt_takes_over_from_fatrops_last_iterate(reference: Mission, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Where fatrop gives up and its last iterate does not pass the check, IPOPT starts from that iterate, not from
+    the guess fatrop was given (from the guess, IPOPT converged in 12 of 29 solves on random-1-0104's first plan and
+    cold replans, against 16 from the iterate). The reference mission's cold plan has such a hand-over (its direct
+    seed's improving try)."""
+    calls: list[tuple[tuple[str, ...], np.ndarray, object]] = []
+    solve = ConvexSubproblem.solve
+
+    def spy_solve(self, sp, x0, solvers=None):
+        sol = solve(self, sp, x0, solvers)
+        calls.append((tuple(solvers or self.solvers), np.array(x0, copy=True), sol))
+        return sol
+
+    monkeypatch.setattr(ConvexSubproblem, "solve", spy_solve)
+    plan = make_planner("cfc-sca-fast", reference).plan(PlanRequest.initial(reference, oracle=True))
+    assert plan.usable, plan.detail
+    handovers = [
+        (before, after)
+        for before, after in itertools.pairwise(calls)
+        if before[0] == ("fatrop",) and not before[2].ok and after[0][0].startswith("ipopt")
+    ]
+    assert handovers, [(c[0], c[2].ok) for c in calls]
+    for (_, guess, fatrop), (_, start, _) in handovers:
+        assert np.all(np.isfinite(fatrop.x))
+        assert np.array_equal(start, fatrop.x)
+        assert not np.array_equal(start, guess)
+
+
 def test_impossible_mission_fails_and_is_not_usable(reference: Mission) -> None:
     # a node too weak to ever clear the threshold near its jammers
     mission = reference.with_node_power(1e-4)

@@ -164,7 +164,11 @@ def run(
                 checked = probe
         fallback = prob.fallback(improve_only) if robust else []
         if not sol.ok and fallback:
-            sol = prob.solve(sp, x0, fallback)
+            # IPOPT starts from fatrop's last iterate, not from this iteration's guess: over random-1-0104's first
+            # plan and 12 of its flight's cold replans, 16 of 29 IPOPT solves converged against 12, in 1460
+            # iterations against 1779 (33 → 21, 42 → 28, 51 → 22 where both converged)
+            start = sol.x if np.all(np.isfinite(sol.x)) else x0
+            sol = prob.solve(sp, start, fallback)
         if not sol.ok:
             if last is None:
                 last = Attempt(
