@@ -156,7 +156,8 @@ def run(
         # iterate is not the subproblem's optimum, so the SCA is not called converged on it
         sol = prob.solve(sp, x0, prob.solvers[:1])
         checked: Check | None = None
-        if not sol.ok and np.all(np.isfinite(sol.x)):
+        finite = bool(np.all(np.isfinite(sol.x)))  # fatrop's last iterate: checked, or IPOPT's start
+        if not sol.ok and finite:
             probe = check(req, prob, sol, active, sigmas)
             if probe.feasible:
                 log.debug("%s: kept fatrop's last iterate (%s), verified", name, sol.status)
@@ -167,7 +168,7 @@ def run(
             # IPOPT starts from fatrop's last iterate, not from this iteration's guess: over random-1-0104's first
             # plan and 12 of its flight's cold replans, 16 of 29 IPOPT solves converged against 12, in 1460
             # iterations against 1779 (33 → 21, 42 → 28, 51 → 22 where both converged)
-            start = sol.x if np.all(np.isfinite(sol.x)) else x0
+            start = sol.x if finite else x0
             sol = prob.solve(sp, start, fallback)
         if not sol.ok:
             if last is None:
