@@ -350,7 +350,15 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     workers = default_workers() if args.workers is None else args.workers
     order = VisitingOrder(args.visiting_order) if args.visiting_order else None
     results = campaign.run_random(
-        args.missions, args.seed, out, planners, workers, args.scheduler, Latency(args.latency), visiting_order=order
+        args.missions,
+        args.seed,
+        out,
+        planners,
+        workers,
+        args.scheduler,
+        Latency(args.latency),
+        visiting_order=order,
+        refly=args.refly_failures,
     )
     aggregated = json.loads((out / "aggregate.json").read_text())
     if args.docs:
@@ -642,6 +650,14 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("shortest", "timed"),
         help="the planners' order of the nodes, written into every drawn mission ([planner] visiting_order; "
         "default: the missions' own, the shortest tour)",
+    )
+    cr.add_argument(
+        "--refly-failures",
+        default=None,
+        metavar="PLANNER",
+        choices=PLANNERS,
+        help="fly every failed feasible mission again with this planner (oracle-fast: the same planner given the "
+        "true motion, which tells a failure of the predictions from one of the planner)",
     )
     cr.set_defaults(func=cmd_campaign)
     cq = csub.add_parser(

@@ -305,6 +305,66 @@ def test_the_failure_table_says_what_each_failed_flight_saw(tmp_path: Path) -> N
     assert "| `missions/c.toml` | 2 | timeout before the first plan | n2 30.0 kbit | – | 0 / 40 |" in text
 
 
+def test_failures_flown_again_are_matched_to_their_rows_and_counted_in_the_report(tmp_path: Path) -> None:
+    def row(name: str, planner: str, completed: bool, collected: float) -> dict:
+        return {
+            "planner": planner,
+            "mission": name,
+            "mission_file": f"missions/{name}.toml",
+            "feasible": True,
+            "completed": completed,
+            "exit": "completed" if completed else "timeout",
+            "bits_required": {"n1": 100e3},
+            "bits_collected": {"n1": collected},
+            "mission_time_s": 250.0 if completed else None,
+            "lower_bound_s": 60.0,
+        }
+
+    rows = [row("a", "cfc-sca-fast", True, 100e3), row("b", "cfc-sca-fast", False, 60e3)]
+    rows += [row("c", "cfc-sca-fast", False, 10e3)]
+    assert campaign.failed_missions(rows) == ["missions/b.toml", "missions/c.toml"]
+    reflights = [row("b", "oracle-fast", True, 100e3), row("c", "oracle-fast", False, 70e3)]
+    camp = {"missions": 3, "seed": 9, "time_limit_s": 300.0, "refly": "oracle-fast"}
+    results = {"latency": "measured", "campaign": camp, "runs": rows, "reflights": reflights}
+    agg = campaign.aggregate(results)
+    planners = agg["planners"]
+    assert list(planners) == ["cfc-sca-fast"]  # the re-flights are not a planner of the campaign
+    assert [f["reflown"] for f in planners["cfc-sca-fast"]["failures"]] == [
+        {"planner": "oracle-fast", "completed": True, "mission_time_s": 250.0, "bits_short": {}},
+        {"planner": "oracle-fast", "completed": False, "mission_time_s": None, "bits_short": {"n1": 30000.0}},
+    ]
+    docs = tmp_path / "mc.md"
+    campaign.write_docs(results, agg, docs, "corridor campaign random --missions 3 --seed 9")
+    text = docs.read_text()
+    assert "1 of the 2 failures flown again completed with it; the other 1 did not." in text
+    assert "| cfc-sca-fast | `missions/b.toml` | yes | 250.0 | none |" in text
+    assert "| cfc-sca-fast | `missions/c.toml` | no | – | n1 30.0 kbit |" in text
+    # a campaign without re-flights says nothing of them
+    del camp["refly"], results["reflights"]
+    campaign.write_docs(results, campaign.aggregate(results), docs, "corridor campaign random --missions 3 --seed 9")
+    assert "flown again" not in docs.read_text()
+
+
+def test_a_failed_mission_is_flown_again_through_the_flight_loop_once(tmp_path: Path) -> None:
+    out = tmp_path / "campaign"
+    missions = campaign.draw_missions(out, 2, 2)
+    files = [str(path.relative_to(out)) for path, _ in missions]
+    # rows as a campaign would have them, the second mission's marked failed (a real failure is not drawn to order)
+    rows = [
+        {"planner": "cfc-sca-fast", "mission_file": files[0], "feasible": True, "completed": True},
+        {"planner": "cfc-sca-fast", "mission_file": files[1], "feasible": True, "completed": False},
+    ]
+    flown = campaign.refly_failures(out, missions, rows, "oracle-fast", progress=False)
+    assert [(r["planner"], r["mission_file"], r["seed"]) for r in flown] == [
+        ("oracle-fast", files[1], missions[1][1].seed)
+    ]
+    assert flown[0]["replans"] > 0 and flown[0]["bits_required"] and isinstance(flown[0]["completed"], bool)
+    (kept,) = (out / "reflights").glob("*.json")
+    stamp = kept.stat().st_mtime_ns
+    again = campaign.refly_failures(out, missions, rows, "oracle-fast", progress=False)
+    assert again == flown and kept.stat().st_mtime_ns == stamp  # resumed, not flown again
+
+
 @pytest.mark.slow
 def test_a_small_perception_sweep_and_its_cells(tmp_path: Path) -> None:
     from sim.campaigns import perception

@@ -50,6 +50,9 @@ class PlannerKind(enum.StrEnum):
     ASTAR_SCA = "astar-sca"  # the A* initial path instead of the corridor
     DWA = "dwa"  # a dynamic-window baseline, no optimisation
     ORACLE = "oracle"  # cfc-sca given the true motion of every node and jammer by its caller
+    #: cfc-sca-fast given the true motion: the companion's planner at its own speed with perfect information (a
+    #: flight that fails with it fails for the planner or the machine, not for the predictions)
+    ORACLE_FAST = "oracle-fast"
     CFC_SCA_PAPER = "cfc-sca-paper"  # the paper's protocol: K fixed from the CFC initial path
     ASTAR_SCA_PAPER = "astar-sca-paper"  # the paper's A* baseline: K fixed from the A* initial path
 
@@ -75,6 +78,8 @@ def make_planner(name: PlannerKind | str, mission: Mission) -> Planner:
         return CfcScaPlanner(mission, label, FAST_GRID, long=LONG_GRID)
     if kind is PlannerKind.ORACLE:
         return CfcScaPlanner(mission, label, FAST_GRID, PAPER_GRID, wants_truth=True, long=LONG_GRID)
+    if kind is PlannerKind.ORACLE_FAST:
+        return CfcScaPlanner(mission, label, FAST_GRID, wants_truth=True, long=LONG_GRID)
     if kind is PlannerKind.ASTAR_SCA:
         from companion.planning.astar import astar_initial_path
 

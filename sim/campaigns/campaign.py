@@ -7,9 +7,11 @@ Layout of ``DIR``:
 - ``screen.json``: the feasibility screen's verdict per mission and the screen's version (:mod:`sim.campaigns.screen`);
 - ``runs/<name>--<planner>.json``: each flight's row, written as it ends, so an
   interrupted campaign resumes without flying it again;
+- ``reflights/<name>--<planner>.json``: with ``--refly-failures PLANNER``, each failed feasible mission flown
+  again with that planner (e.g. ``oracle-fast``, the same planner given the true motion), the same row format;
 - ``results.json``: the evaluator's format (``{"mission", "latency", "runs": [...]}``),
   each row the summary.json fields plus ``mission_file`` (relative to DIR) and
-  ``feasible`` (true, or the screen's reason);
+  ``feasible`` (true, or the screen's reason); the re-flights under ``"reflights"``;
 - ``aggregate.json``: :func:`aggregate`'s figures, from which the report is written.
 """
 
@@ -167,9 +169,11 @@ def run_random(
     latency: Latency = Latency.MEASURED,
     progress: bool = True,
     visiting_order: VisitingOrder | None = None,
+    refly: str | None = None,
 ) -> dict[str, Any]:
     """Draw, screen and fly the campaign (resuming what ``out/runs`` holds); returns results.json's dict.
-    ``visiting_order``: the planners' order of the nodes in every mission (None: the missions' default)."""
+    ``visiting_order``: the planners' order of the nodes in every mission (None: the missions' default);
+    ``refly``: a planner that flies every failed feasible mission again (see :func:`refly_failures`)."""
     missions = draw_missions(out, n, seed, visiting_order)
     verdicts = screened(out, missions, workers, scheduler, progress)
     runs_dir = out / "runs"
@@ -194,6 +198,7 @@ def run_random(
     for _, mission in missions:
         for planner in planners:
             rows.append(json.loads((runs_dir / f"{mission.name}--{planner}.json").read_text()))
+    reflights = refly_failures(out, missions, rows, refly, workers, scheduler, latency, progress) if refly else []
     results = {
         "mission": f"random campaign: {n} missions, seed {seed}",
         "latency": latency.value,
@@ -205,13 +210,76 @@ def run_random(
             "time_limit_s": TIME_LIMIT_S,
             # what the drawn missions ask for (their own default when the campaign does not say)
             "visiting_order": missions[0][1].planner.visiting_order.value if missions else None,
+            "refly": refly,
         },
         "runs": rows,
+        "reflights": reflights,
     }
     (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
     aggregated = aggregate(results)
     (out / "aggregate.json").write_text(json.dumps(aggregated, indent=1) + "\n")
     return results
+
+
+def failed_missions(rows: list[dict[str, Any]]) -> list[str]:
+    """The mission files of the feasible missions some planner did not complete, in the rows' order, once each."""
+    return list(dict.fromkeys(r["mission_file"] for r in rows if r["feasible"] is True and not r.get("completed")))
+
+
+def refly_failures(
+    out: Path,
+    missions: list[tuple[Path, Mission]],
+    rows: list[dict[str, Any]],
+    planner: str,
+    workers: int = 1,
+    scheduler: str | None = None,
+    latency: Latency = Latency.MEASURED,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """Fly every failed feasible mission of ``rows`` again with ``planner`` (its seed, the same flight loop and
+    latency mode), resuming what ``out/reflights`` holds; returns their rows in the failures' order.
+
+    With ``oracle-fast`` (the campaign's planner given the true motion of every node and jammer) this splits the
+    failures: one that completes with the true motion failed on the predictions; one that does not, on the
+    planner or the machine."""
+    by_file = {str(path.relative_to(out)): (path, mission) for path, mission in missions}
+    files = [f for f in failed_missions(rows) if f in by_file]
+    folder = out / "reflights"
+    folder.mkdir(parents=True, exist_ok=True)
+    target = {f: folder / f"{by_file[f][1].name}--{planner}.json" for f in files}
+    todo = [f for f in files if not target[f].exists()]
+    verdict = {r["mission_file"]: r["feasible"] for r in rows}
+
+    def keep(k: int, run: Run) -> None:
+        path, mission = by_file[todo[k]]
+        write_row(target[todo[k]], _row(out, path, mission, verdict[todo[k]], run))
+
+    if todo:
+        flights = [
+            Flight(by_file[f][1], planner, by_file[f][1].seed, latency, f"{by_file[f][1].name} {planner}") for f in todo
+        ]
+        run_flights(flights, workers, scheduler, bar if progress else None, on_result=keep)
+    return [json.loads(target[f].read_text()) for f in files]
+
+
+def _reflown(row: dict[str, Any] | None) -> dict[str, Any] | None:
+    """What a failure's re-flight did (its planner, whether it completed, its time and the data it left short)."""
+    if row is None:
+        return None
+    return {
+        "planner": row["planner"],
+        "completed": bool(row.get("completed")),
+        "mission_time_s": row.get("mission_time_s"),
+        "bits_short": _bits_short(row),
+    }
+
+
+def _bits_short(row: dict[str, Any]) -> dict[str, float]:
+    return {
+        k: round(row["bits_required"][k] - v, 1)
+        for k, v in (row.get("bits_collected") or {}).items()
+        if row["bits_required"][k] - v > 1e-6
+    }
 
 
 def aggregate(results: dict[str, Any]) -> dict[str, Any]:
@@ -222,6 +290,7 @@ def aggregate(results: dict[str, Any]) -> dict[str, Any]:
     for r in rows:
         by.setdefault(r["planner"], []).append(r)
     oracle = {r["mission_file"]: r for r in by.get("oracle", []) if r.get("completed")}
+    reflown = {r["mission_file"]: r for r in results.get("reflights") or []}
     out: dict[str, Any] = {"latency": results.get("latency"), "planners": {}}
     for planner, rs in by.items():
         feasible = [r for r in rs if r["feasible"] is True]
@@ -262,11 +331,7 @@ def aggregate(results: dict[str, Any]) -> dict[str, Any]:
                     "mission_file": r["mission_file"],
                     "exit": r.get("exit"),
                     "reason": r.get("infeasible") or _failure(r),
-                    "bits_short": {
-                        k: round(r["bits_required"][k] - v, 1)
-                        for k, v in (r.get("bits_collected") or {}).items()
-                        if r["bits_required"][k] - v > 1e-6
-                    },
+                    "bits_short": _bits_short(r),
                     # what the flight loop saw: for telling a slow plan from a lost one
                     "nodes": len(r["bits_required"]),
                     "first_plan_s": r.get("first_plan_s"),
@@ -274,6 +339,7 @@ def aggregate(results: dict[str, Any]) -> dict[str, Any]:
                     "replans_rejected": r.get("replans_rejected"),
                     "replans_improved": r.get("replans_improved"),
                     "end_error_m": r.get("end_error_m"),
+                    "reflown": _reflown(reflown.get(r["mission_file"])),
                 }
                 for r in feasible
                 if not r.get("completed")
@@ -315,6 +381,37 @@ def _failure(row: dict[str, Any]) -> str | None:
 
 def _verdict(ok: bool) -> str:
     return "met" if ok else "**not met**"
+
+
+def _reflight_lines(failures: list[tuple[str, dict[str, Any]]], planner: str | None) -> list[str]:
+    """The report's section on the failures flown again (``--refly-failures``), counted from their rows."""
+    if planner is None:
+        return []
+    lines = ["", f"### The failures flown again with `{planner}`", ""]
+    flown = [(p, f) for p, f in failures if f.get("reflown")]
+    if not flown:
+        return [*lines, "None was flown again."]
+    done = [(p, f) for p, f in flown if f["reflown"]["completed"]]
+    lines += [
+        f"Each failed mission flown again with `{planner}` (its seed, the same flight loop and latency mode). "
+        f"{len(done)} of the {len(flown)} failures flown again completed"
+        + (f" with it; the other {len(flown) - len(done)} did not." if len(done) < len(flown) else " with it.")
+        + (
+            " `oracle-fast` is the campaign's planner given the true motion of every node and jammer: a failure it"
+            " completes is the predictions' doing, one it does not is the planner's or the machine's."
+            if planner == "oracle-fast"
+            else ""
+        ),
+        "",
+        f"| planner | mission | {planner}: completed | time (s) | data short |",
+        "|---|---|---|---|---|",
+    ]
+    for p, f in flown:
+        r = f["reflown"]
+        short = ", ".join(f"{k} {v / 1e3:.1f} kbit" for k, v in r["bits_short"].items()) or "none"
+        when = "–" if r["mission_time_s"] is None else f"{r['mission_time_s']:.1f}"
+        lines.append(f"| {p} | `{f['mission_file']}` | {'yes' if r['completed'] else 'no'} | {when} | {short} |")
+    return lines
 
 
 def write_docs(results: dict[str, Any], aggregated: dict[str, Any], md_path: Path, command: str) -> None:
@@ -430,6 +527,7 @@ def write_docs(results: dict[str, Any], aggregated: dict[str, Any], md_path: Pat
                 f"| {f.get('replans_rejected', '–')} / {f.get('replans', '–')} "
                 f"| {f.get('replans_improved', '–')} | {number(f.get('end_error_m'), '.0f')} |"
             )
+        lines += _reflight_lines(failures, results.get("campaign", {}).get("refly"))
     else:
         lines.append("None.")
     lines += ["", "## Limit violations", ""]

@@ -30,6 +30,7 @@ COLORS = {
     "astar-sca": "tab:blue",
     "dwa": "tab:green",
     "oracle": "tab:purple",
+    "oracle-fast": "tab:pink",
     "cfc-sca-paper": "tab:orange",
     "astar-sca-paper": "tab:cyan",
 }
@@ -290,7 +291,8 @@ def write_docs(mission: Mission, runs: list[Run], figs: list[Path], md_path: Pat
         "solve latency, late plans re-anchored, the safety gate, completion on telemetry) against the simulator's "
         "autopilot, physics, world and fading radio on a virtual clock, take-off included. "
         f"Latency mode: `{results['latency']}` (a plan reaches the loop at its submit time plus its "
-        "solve time). `oracle` is given the true motion. `*-paper` planners keep the paper's protocol (K fixed "
+        "solve time). `oracle` and `oracle-fast` (cfc-sca and cfc-sca-fast) are given the true motion. "
+        "`*-paper` planners keep the paper's protocol (K fixed "
         "from the initial path, §3–4); the others search for the minimum time. Data delivered is the simulator's "
         "radio count; clearance is the margin beyond radius + safe distance (negative = incursion).",
         "",
