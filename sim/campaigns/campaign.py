@@ -383,7 +383,7 @@ def _verdict(ok: bool) -> str:
     return "met" if ok else "**not met**"
 
 
-def _reflight_lines(failures: list[tuple[str, dict[str, Any]]], planner: str | None) -> list[str]:
+def _reflight_lines(failures: list[tuple[str, dict[str, Any]]], planner: str | None, latency: str | None) -> list[str]:
     """The report's section on the failures flown again (``--refly-failures``), counted from their rows."""
     if planner is None:
         return []
@@ -398,8 +398,15 @@ def _reflight_lines(failures: list[tuple[str, dict[str, Any]]], planner: str | N
         + (f" with it; the other {len(flown) - len(done)} did not." if len(done) < len(flown) else " with it.")
         + (
             " `oracle-fast` is the campaign's planner given the true motion of every node and jammer: a failure it"
-            " completes is the predictions' doing, one it does not is the planner's or the machine's."
+            " completes is one the planner flies with perfect positions; one it does not fails even then, on the"
+            " planner or the machine."
             if planner == "oracle-fast"
+            else ""
+        )
+        + (
+            " One flight each: with measured latency a flight's solves follow the machine's timing, so a mission"
+            " near the time limit can go either way."
+            if latency == "measured"
             else ""
         ),
         "",
@@ -527,7 +534,7 @@ def write_docs(results: dict[str, Any], aggregated: dict[str, Any], md_path: Pat
                 f"| {f.get('replans_rejected', '–')} / {f.get('replans', '–')} "
                 f"| {f.get('replans_improved', '–')} | {number(f.get('end_error_m'), '.0f')} |"
             )
-        lines += _reflight_lines(failures, results.get("campaign", {}).get("refly"))
+        lines += _reflight_lines(failures, results.get("campaign", {}).get("refly"), results.get("latency"))
     else:
         lines.append("None.")
     lines += ["", "## Limit violations", ""]
