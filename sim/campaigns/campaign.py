@@ -240,8 +240,9 @@ def refly_failures(
     latency mode), resuming what ``out/reflights`` holds; returns their rows in the failures' order.
 
     With ``oracle-fast`` (the campaign's planner given the true motion of every node and jammer) this splits the
-    failures: one that completes with the true motion failed on the predictions; one that does not, on the
-    planner or the machine."""
+    failures: one that completes with the true motion is one the planner flies with perfect positions; one that
+    does not fails even then, on the planner or the machine (one flight each: with measured latency, a mission
+    near the time limit can go either way)."""
     by_file = {str(path.relative_to(out)): (path, mission) for path, mission in missions}
     files = [f for f in failed_missions(rows) if f in by_file]
     folder = out / "reflights"
@@ -275,6 +276,7 @@ def _reflown(row: dict[str, Any] | None) -> dict[str, Any] | None:
 
 
 def _bits_short(row: dict[str, Any]) -> dict[str, float]:
+    """The data (bit) a flight's row left uncollected, per node it fell short on."""
     return {
         k: round(row["bits_required"][k] - v, 1)
         for k, v in (row.get("bits_collected") or {}).items()
