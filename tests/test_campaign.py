@@ -252,6 +252,8 @@ def test_a_small_campaign_and_its_aggregate(tmp_path: Path) -> None:
     ratios = sorted(r["mission_time_s"] / r["lower_bound_s"] for r in done)
     assert sorted(agg["ratios"]) == pytest.approx(ratios)
     assert all(ratio >= 1.0 for ratio in ratios)  # nothing beats the kinematic lower bound
+    # each flight's warnings beside its row (the console shows the progress bar)
+    assert sorted(p.stem for p in (out / "logs").glob("*.log")) == sorted(p.stem for p in (out / "runs").glob("*.json"))
     # interrupted: one flight's row lost; running again flies that one only
     runs = sorted((out / "runs").glob("*.json"))
     lost, kept = runs[0], runs[1:]
@@ -359,6 +361,7 @@ def test_a_failed_mission_is_flown_again_through_the_flight_loop_once(tmp_path: 
         ("oracle-fast", files[1], missions[1][1].seed)
     ]
     assert flown[0]["replans"] > 0 and flown[0]["bits_required"] and isinstance(flown[0]["completed"], bool)
+    assert (out / "logs" / f"{missions[1][1].name}--oracle-fast--reflight.log").is_file()
     (kept,) = (out / "reflights").glob("*.json")
     stamp = kept.stat().st_mtime_ns
     again = campaign.refly_failures(out, missions, rows, "oracle-fast", progress=False)

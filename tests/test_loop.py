@@ -255,6 +255,11 @@ def test_planner_bugs_do_not_end_the_flight() -> None:
     assert_clean_completion(s)
     assert s["planner_errors"] == 3
     assert s["replans"] >= 20 and s["replans_adopted"] >= 20  # it kept replanning after the errors
+    # each error is one of the flight's warnings, kept with its time in the flight (what a campaign's logs/ hold)
+    errors = [(t, text) for t, level, text in run.events if level == "WARN" and "planner error" in text]
+    assert len(errors) == 3 and all("injected" in text for _, text in errors)
+    assert [t for t, _ in errors] == sorted(t for t, _ in errors) and 0.0 < errors[0][0] < s["virtual_time_s"]
+    assert run.events_text().count("planner error") == 3
 
 
 def test_late_replans_are_reanchored_and_the_lead_follows_latency() -> None:

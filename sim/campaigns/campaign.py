@@ -7,6 +7,8 @@ Layout of ``DIR``:
 - ``screen.json``: the feasibility screen's verdict per mission and the screen's version (:mod:`sim.campaigns.screen`);
 - ``runs/<name>--<planner>.json``: each flight's row, written as it ends, so an
   interrupted campaign resumes without flying it again;
+- ``logs/<name>--<planner>.log``: each flight's warnings (plans dropped, late, re-anchored), one per line with
+  its time in the flight (the console shows the progress bar only);
 - ``reflights/<name>--<planner>.json``: with ``--refly-failures PLANNER``, each failed feasible mission flown
   again with that planner (e.g. ``oracle-fast``, the same planner given the true motion), the same row format;
 - ``results.json``: the evaluator's format (``{"mission", "latency", "runs": [...]}``),
@@ -144,6 +146,13 @@ def write_row(target: Path, row: dict[str, Any]) -> None:
     write_whole(target, json.dumps(row) + "\n")
 
 
+def write_log(out: Path, stem: str, run: Run) -> None:
+    """A flight's warnings (``Run.events``) in ``out/logs/<stem>.log``: time in the flight (s), level, text."""
+    folder = out / "logs"
+    folder.mkdir(parents=True, exist_ok=True)
+    write_whole(folder / f"{stem}.log", run.events_text())
+
+
 def _row(out: Path, path: Path, mission: Mission, feasible: bool | str, run: Run) -> dict[str, Any]:
     s = run.summary
     row = {
@@ -190,6 +199,7 @@ def run_random(
     def keep(k: int, run: Run) -> None:
         path, mission, planner = todo[k]
         row = _row(out, path, mission, verdicts[mission.name], run)
+        write_log(out, f"{mission.name}--{planner}", run)  # before the row: a flight with a row has its log
         write_row(runs_dir / f"{mission.name}--{planner}.json", row)
 
     if flights:
@@ -253,6 +263,7 @@ def refly_failures(
 
     def keep(k: int, run: Run) -> None:
         path, mission = by_file[todo[k]]
+        write_log(out, target[todo[k]].stem + "--reflight", run)
         write_row(target[todo[k]], _row(out, path, mission, verdict[todo[k]], run))
 
     if todo:

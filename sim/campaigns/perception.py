@@ -25,7 +25,7 @@ import numpy as np
 
 from companion.flight.executor import Latency
 from companion.model.mission import Mission, Prediction
-from sim.campaigns.campaign import violations, wilson, write_row
+from sim.campaigns.campaign import violations, wilson, write_log, write_row
 from sim.evaluation.evaluate import Run
 from sim.evaluation.pool import Flight, bar, run_flights
 from sim.missionfile import dumps
@@ -144,6 +144,7 @@ def run(
             "incursion": (flown.summary.get("min_obstacle_clearance_m") or 0.0) < 0.0,
             "limit_violations": violations(mission, flown.summary),
         }
+        write_log(out, target(path, seed).stem, flown)
         write_row(target(path, seed), row)
 
     flights = [Flight(m, planner, seed, latency, f"{path.stem} seed {seed}") for path, m, _, seed in todo]

@@ -17,6 +17,7 @@ of its work (``deterministic``: the same seed gives identical results).
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Callable
@@ -38,6 +39,8 @@ from companion.planning.planners import Planner, make_planner
 from sim.px4.autopilot import Autopilot
 from sim.px4.vehicle import Setpoint, VehicleParams
 from sim.world.feed import VehicleSample, WorldFeed
+
+log = logging.getLogger(__name__)
 
 PHYSICS_HZ = 250.0
 LOOP_EVERY = 2  # physics steps per loop tick (the companion's loop ticks every few ms)
@@ -121,6 +124,13 @@ class Run:
     summary: dict[str, Any]
     series: dict[str, np.ndarray] = field(default_factory=dict)
     wall_s: float = 0.0
+    #: the flight loop's warnings, in order: (virtual time s since the flight began, level, text); logged at INFO
+    #: only, so that a campaign's console is its progress bar and each flight's story stays with its flight
+    events: list[tuple[float, str, str]] = field(default_factory=list)
+
+    def events_text(self) -> str:
+        """:attr:`events` as a log file's text: one line each, its time in the flight (s), level and text."""
+        return "".join(f"{t:8.1f} s {level:<5} {text}\n" for t, level, text in self.events)
 
 
 def fly(
@@ -157,12 +167,20 @@ def fly(
         planner = wrap_planner(planner)
     inbox, ingest = Inbox(mission.name), Ingest(mission)
     cfg = replace(config or LoopConfig(), time_limit_s=time_limit_s)
+    events: list[tuple[float, str, str]] = []
+
+    def sink(what: str, **values: Any) -> None:
+        if what == "event" and values.get("level") in ("WARN", "ERROR"):
+            events.append((t, values["level"], values["text"]))
+            log.info("%s %s t=%.1f s: %s", mission.name, planner_name, t, values["text"])
+
     loop = FlightLoop(
         mission,
         planner,
         link,
         ingest,
         inbox.drain,
+        sink=sink,
         config=cfg,
         clock=lambda: t,
         truth_epoch_s=0.0,
@@ -210,7 +228,7 @@ def fly(
     summary["virtual_time_s"] = t
     series = {k: np.array(v) for k, v in rows.items()}
     node_power = mission.nodes[0].power_mw if mission.nodes else math.nan
-    return Run(planner_name, node_power, int(seed), summary, series, time.perf_counter() - wall0)
+    return Run(planner_name, node_power, int(seed), summary, series, time.perf_counter() - wall0, events)
 
 
 #: Fields that are wall-clock measurements, not part of the flight (excluded from determinism).

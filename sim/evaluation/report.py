@@ -244,6 +244,10 @@ def run(
     runs = evaluate(mission, planners, powers, seeds, latency=latency, workers=workers, scheduler=scheduler)
     wall = time.perf_counter() - t0
     (out / "results.json").write_text(json.dumps(results_json(mission, runs), indent=1) + "\n")
+    logs = out / "logs"  # each flight's warnings (the console shows the progress bar)
+    logs.mkdir(exist_ok=True)
+    for r in runs:
+        (logs / f"{r.planner}--{r.node_power_mw:g}mW--seed{r.seed}.log").write_text(r.events_text())
     figs = figures(mission, runs, out)
     flown = simulated_s(runs)
     if docs is not None:
