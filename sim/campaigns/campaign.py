@@ -396,6 +396,11 @@ def _verdict(ok: bool) -> str:
     return "met" if ok else "**not met**"
 
 
+def _short_text(bits_short: dict[str, float]) -> str:
+    """A failure's data short (see :func:`_bits_short`) as the report's tables write it: "n2 30.0 kbit", or "none"."""
+    return ", ".join(f"{k} {v / 1e3:.1f} kbit" for k, v in bits_short.items()) or "none"
+
+
 def _reflight_lines(failures: list[tuple[str, dict[str, Any]]], planner: str | None, latency: str | None) -> list[str]:
     """The report's section on the failures flown again (``--refly-failures``), counted from their rows."""
     if planner is None:
@@ -428,7 +433,7 @@ def _reflight_lines(failures: list[tuple[str, dict[str, Any]]], planner: str | N
     ]
     for p, f in flown:
         r = f["reflown"]
-        short = ", ".join(f"{k} {v / 1e3:.1f} kbit" for k, v in r["bits_short"].items()) or "none"
+        short = _short_text(r["bits_short"])
         when = "–" if r["mission_time_s"] is None else f"{r['mission_time_s']:.1f}"
         lines.append(f"| {p} | `{f['mission_file']}` | {'yes' if r['completed'] else 'no'} | {when} | {short} |")
     return lines
@@ -540,7 +545,7 @@ def write_docs(results: dict[str, Any], aggregated: dict[str, Any], md_path: Pat
             return "–" if x is None else format(x, fmt)
 
         for planner, f in failures:
-            short = ", ".join(f"{k} {v / 1e3:.1f} kbit" for k, v in f["bits_short"].items()) or "none"
+            short = _short_text(f["bits_short"])
             lines.append(
                 f"| {planner} | `{f['mission_file']}` | {f.get('nodes', '–')} | {f['reason']} | {short} "
                 f"| {number(f.get('first_plan_s'), '.1f')} "
